@@ -1,0 +1,413 @@
+"""Soup manifests: load YAML, interpolate ``${VARS}``, validate, return frozen typed records.
+
+A manifest says everything about each embodiment in the soup (source, key mapping, robot type,
+action space, control rate, weight, named transform); code never special-cases a dataset. See
+docs/datasets.md and DESIGN.md ("Contract: the manifest").
+
+Validation is in two layers:
+
+* ``load_manifest`` checks structure: keys, types, weights, names, action spaces, transforms,
+  views, formats. Every error names the file, the entry and the field.
+* ``check_sources`` opens each source (cheap: feature specs, no episodes) and checks that its
+  path exists and that the mapped image views, proprio, language and action keys are present.
+  A path whose variable is unset (``${OXE_ROOT}`` with no default) cannot be checked; the build
+  job refuses it, ``check`` reports it as unchecked.
+
+    python -m flower_data.manifest check manifests/flower_soup.yaml manifests/demo.yaml
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import os
+import re
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from flower_data.action_spaces import ActionSpaceRegistry, space_from_manifest
+
+#: Canonical camera roles (Octo's convention); a manifest maps each to a source key.
+VIEWS: tuple[str, ...] = ("primary", "secondary", "wrist")
+
+_TOP_KEYS = {"name", "chunk_length", "image_size", "action_spaces", "datasets", "seed", "description"}
+_ENTRY_KEYS = {
+    "name",
+    "weight",
+    "source",
+    "robot_type",
+    "action_space",
+    "control_hz",
+    "standardize",
+    "transform_options",
+    "images",
+    "proprio",
+    "language",
+    "action",
+}
+_REQUIRED_ENTRY_KEYS = ("name", "weight", "source", "robot_type", "action_space", "control_hz", "images", "language")
+_SOURCE_KEYS = {"format", "path", "split", "options"}
+_NAME_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
+_VAR_RE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+class ManifestError(ValueError):
+    """A manifest that cannot be used; the message names file, entry and field."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SourceSpec:
+    """Where and how to read one dataset."""
+
+    format: str
+    """Reader tag: ``rlds``, ``zarr`` or ``libero_hdf5``."""
+    path: str
+    """Source path after ``${VAR}`` interpolation (still containing ``${VAR}`` if unresolved)."""
+    split: str = "train"
+    """Split name inside the source."""
+    options: Mapping[str, Any] = field(default_factory=dict)
+    """Reader options, passed through to the reader."""
+    unresolved: tuple[str, ...] = ()
+    """Variables the path needs that are unset (then the path cannot be used)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatasetEntry:
+    """One dataset of the soup."""
+
+    name: str
+    """Unique name; also the output folder."""
+    weight: float
+    """Sampling weight as written."""
+    share: float
+    """Weight normalised over the soup (shares sum to 1)."""
+    source: SourceSpec
+    """Where to read it."""
+    robot_type: str
+    """Goes into the prompt "Agent Type: ..."."""
+    action_space: str
+    """Registry tag; goes into the prompt "Action Space: ..."."""
+    control_hz: float
+    """True control rate of the data."""
+    standardize: str | None
+    """Named transform in ``flower_data.standardize.TRANSFORMS``; None = plain key mapping."""
+    transform_options: Mapping[str, Any]
+    """Options for the transform."""
+    images: Mapping[str, str]
+    """Canonical view -> flattened source step key."""
+    proprio: str | None
+    """Flattened step key of the proprioceptive state, or None."""
+    language: str
+    """Flattened step key (or metadata key) of the instruction."""
+    action: str = "action"
+    """Flattened step key of the raw action (transforms may read more keys)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Manifest:
+    """A validated soup manifest."""
+
+    name: str
+    """Soup name."""
+    path: str
+    """The YAML file it came from."""
+    sha256: str
+    """SHA-256 of the file's bytes (recorded in the soup index)."""
+    chunk_length: int
+    """H: future actions per sample."""
+    image_size: tuple[int, int]
+    """(height, width) images are resized to."""
+    action_spaces: ActionSpaceRegistry
+    """Built-ins plus the manifest's additions."""
+    datasets: tuple[DatasetEntry, ...]
+    """The soup's datasets, in manifest order."""
+    seed: int = 0
+    """Seed for shard mixing order."""
+
+    def dataset(self, name: str) -> DatasetEntry:
+        for d in self.datasets:
+            if d.name == name:
+                return d
+        raise KeyError(f"{self.path}: no dataset {name!r}; have {[d.name for d in self.datasets]}")
+
+    def used_action_spaces(self) -> list[str]:
+        """Tags in order of first use: this fixes the model's action heads."""
+        seen: list[str] = []
+        for d in self.datasets:
+            if d.action_space not in seen:
+                seen.append(d.action_space)
+        return seen
+
+
+def interpolate(text: str, env: Mapping[str, str]) -> tuple[str, tuple[str, ...]]:
+    """Replace ``${VAR}`` and ``${VAR:-default}``; return the text and the unset variables."""
+    missing: list[str] = []
+
+    def sub(m: re.Match[str]) -> str:
+        var, default = m.group(1), m.group(2)
+        if var in env and env[var] != "":
+            return env[var]
+        if default is not None:
+            return default
+        missing.append(var)
+        return m.group(0)
+
+    return _VAR_RE.sub(sub, text), tuple(missing)
+
+
+def _known_transforms() -> set[str]:
+    from flower_data.standardize import TRANSFORMS
+
+    return set(TRANSFORMS)
+
+
+def _known_formats() -> set[str]:
+    from flower_data.sources import READERS
+
+    return set(READERS)
+
+
+def _positive_number(value: Any, where: str, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ManifestError(f"{where}: field {what!r} must be a positive number, got {value!r}")
+    if not math.isfinite(value) or value <= 0:
+        raise ManifestError(f"{where}: field {what!r} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def _string(value: Any, where: str, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise ManifestError(f"{where}: field {what!r} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _parse_source(raw: Any, where: str, env: Mapping[str, str]) -> SourceSpec:
+    if not isinstance(raw, Mapping):
+        raise ManifestError(f"{where}: field 'source' must be a mapping with keys {sorted(_SOURCE_KEYS)}")
+    unknown = set(raw) - _SOURCE_KEYS
+    if unknown:
+        raise ManifestError(
+            f"{where}: field 'source': unknown key(s) {sorted(unknown)}; allowed {sorted(_SOURCE_KEYS)}"
+        )
+    fmt = _string(raw.get("format"), where, "source.format")
+    formats = _known_formats()
+    if fmt not in formats:
+        raise ManifestError(f"{where}: field 'source.format': unknown source format {fmt!r}; known {sorted(formats)}")
+    path, missing = interpolate(_string(raw.get("path"), where, "source.path"), env)
+    if not missing and not os.path.isabs(path):
+        # Relative paths are relative to the working directory, as a user types them.
+        path = os.path.normpath(path)
+    split = _string(raw.get("split", "train"), where, "source.split")
+    options = raw.get("options", {}) or {}
+    if not isinstance(options, Mapping):
+        raise ManifestError(f"{where}: field 'source.options' must be a mapping")
+    return SourceSpec(format=fmt, path=path, split=split, options=dict(options), unresolved=missing)
+
+
+def _parse_entry(raw: Any, i: int, file: str, env: Mapping[str, str], spaces: ActionSpaceRegistry) -> dict[str, Any]:
+    where0 = f"{file}: datasets[{i}]"
+    if not isinstance(raw, Mapping):
+        raise ManifestError(f"{where0}: each dataset must be a mapping, got {type(raw).__name__}")
+    name = raw.get("name")
+    where = f"{file}: dataset {name!r}" if isinstance(name, str) else where0
+    unknown = set(raw) - _ENTRY_KEYS
+    if unknown:
+        raise ManifestError(f"{where}: unknown key(s) {sorted(unknown)}; allowed {sorted(_ENTRY_KEYS)}")
+    for key in _REQUIRED_ENTRY_KEYS:
+        if key not in raw:
+            raise ManifestError(f"{where}: field {key!r} is required")
+    name = _string(name, where, "name")
+    if not _NAME_RE.match(name):
+        raise ManifestError(f"{where}: field 'name' may hold only letters, digits, '_' and '-', got {name!r}")
+    weight = _positive_number(raw["weight"], where, "weight")
+    space = _string(raw["action_space"], where, "action_space")
+    if space not in spaces:
+        raise ManifestError(f"{where}: field 'action_space': unknown action space {space!r}; known {sorted(spaces)}")
+    transform = raw.get("standardize")
+    if transform is not None:
+        transform = _string(transform, where, "standardize")
+        known = _known_transforms()
+        if transform not in known:
+            raise ManifestError(f"{where}: field 'standardize': unknown transform {transform!r}; known {sorted(known)}")
+    images = raw["images"]
+    if not isinstance(images, Mapping) or not images:
+        raise ManifestError(f"{where}: field 'images' must map at least one view ({list(VIEWS)}) to a source key")
+    for view, key in images.items():
+        if view not in VIEWS:
+            raise ManifestError(f"{where}: field 'images': unknown image view {view!r}; known {list(VIEWS)}")
+        _string(key, where, f"images.{view}")
+    if "primary" not in images:
+        raise ManifestError(f"{where}: field 'images': the 'primary' view is required")
+    proprio = raw.get("proprio")
+    if proprio is not None:
+        proprio = _string(proprio, where, "proprio")
+    options = raw.get("transform_options", {}) or {}
+    if not isinstance(options, Mapping):
+        raise ManifestError(f"{where}: field 'transform_options' must be a mapping")
+    return {
+        "name": name,
+        "weight": weight,
+        "source": _parse_source(raw["source"], where, env),
+        "robot_type": _string(raw["robot_type"], where, "robot_type"),
+        "action_space": space,
+        "control_hz": _positive_number(raw["control_hz"], where, "control_hz"),
+        "standardize": transform,
+        "transform_options": dict(options),
+        "images": dict(images),
+        "proprio": proprio,
+        "language": _string(raw["language"], where, "language"),
+        "action": _string(raw.get("action", "action"), where, "action"),
+    }
+
+
+def load_manifest(
+    path: str | os.PathLike[str], *, data_root: str | None = None, env: Mapping[str, str] | None = None
+) -> Manifest:
+    """Load and validate a manifest. ``data_root`` sets ``${DATA_ROOT}``; ``env`` defaults to os.environ."""
+    file = str(path)
+    try:
+        data = Path(file).read_bytes()
+    except OSError as e:
+        raise ManifestError(f"{file}: cannot read manifest: {e.strerror}") from None
+    env = dict(os.environ if env is None else env)
+    if data_root is not None:
+        env["DATA_ROOT"] = data_root
+    try:
+        raw = yaml.safe_load(data)
+    except yaml.YAMLError as e:
+        raise ManifestError(f"{file}: not valid YAML: {e}") from None
+    if not isinstance(raw, Mapping):
+        raise ManifestError(f"{file}: a manifest must be a mapping with keys {sorted(_TOP_KEYS)}")
+    unknown = set(raw) - _TOP_KEYS
+    if unknown:
+        raise ManifestError(f"{file}: unknown top-level key(s) {sorted(unknown)}; allowed {sorted(_TOP_KEYS)}")
+    name = _string(raw.get("name"), file, "name")
+    chunk = raw.get("chunk_length", 20)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ManifestError(f"{file}: field 'chunk_length' must be a positive integer, got {chunk!r}")
+    size = raw.get("image_size", [224, 224])
+    if (
+        not isinstance(size, Sequence)
+        or len(size) != 2
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size)
+    ):
+        raise ManifestError(f"{file}: field 'image_size' must be [height, width] of positive integers, got {size!r}")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ManifestError(f"{file}: field 'seed' must be an integer, got {seed!r}")
+    extra = raw.get("action_spaces", {}) or {}
+    if not isinstance(extra, Mapping):
+        raise ManifestError(f"{file}: field 'action_spaces' must be a mapping of name -> {{dim, gripper, ...}}")
+    try:
+        spaces = ActionSpaceRegistry(
+            {str(k): space_from_manifest(str(k), v, f"{file}: action_spaces") for k, v in extra.items()}
+        )
+    except ValueError as e:
+        raise ManifestError(str(e)) from None
+    entries_raw = raw.get("datasets")
+    if not isinstance(entries_raw, list) or not entries_raw:
+        raise ManifestError(f"{file}: field 'datasets' must be a non-empty list of dataset entries")
+    parsed = [_parse_entry(e, i, file, env, spaces) for i, e in enumerate(entries_raw)]
+    seen: set[str] = set()
+    for p in parsed:
+        if p["name"] in seen:
+            raise ManifestError(f"{file}: dataset {p['name']!r}: field 'name': duplicate dataset name")
+        seen.add(p["name"])
+    total = sum(p["weight"] for p in parsed)
+    datasets = tuple(DatasetEntry(share=p["weight"] / total, **p) for p in parsed)
+    return Manifest(
+        name=name,
+        path=file,
+        sha256=hashlib.sha256(data).hexdigest(),
+        chunk_length=chunk,
+        image_size=(size[0], size[1]),
+        action_spaces=spaces,
+        datasets=datasets,
+        seed=seed,
+    )
+
+
+def check_sources(manifest: Manifest, *, allow_unresolved: bool = False) -> list[str]:
+    """Open every source and check its path and mapped keys. Returns notes for unchecked entries.
+
+    Raises ManifestError naming file, dataset and field on the first problem."""
+    from flower_data.sources import open_source
+
+    notes: list[str] = []
+    for d in manifest.datasets:
+        where = f"{manifest.path}: dataset {d.name!r}"
+        if d.source.unresolved:
+            msg = f"{where}: field 'source.path': variable(s) {list(d.source.unresolved)} not set ({d.source.path})"
+            if not allow_unresolved:
+                raise ManifestError(msg + "; set them or pass --data-root")
+            notes.append(f"{d.name}: path not checked, {', '.join(d.source.unresolved)} not set")
+            continue
+        if not os.path.exists(d.source.path):
+            raise ManifestError(f"{where}: field 'source.path': missing path {d.source.path!r}")
+        try:
+            source = open_source(d.name, d.source.format, d.source.path, d.source.split, d.source.options)
+            keys = source.step_keys()
+        except ManifestError:
+            raise
+        except Exception as e:  # a reader's own error, given the manifest's context
+            raise ManifestError(f"{where}: field 'source': cannot open {d.source.path!r}: {e}") from None
+        wanted = {f"images.{v}": k for v, k in d.images.items()}
+        wanted["language"] = d.language
+        if d.proprio:
+            wanted["proprio"] = d.proprio
+        if d.standardize is None:
+            wanted["action"] = d.action
+        for what, key in wanted.items():
+            if key not in keys:
+                kind = "image view" if what.startswith("images.") else "key"
+                raise ManifestError(f"{where}: field {what!r}: the source lacks {kind} {key!r}; it has {sorted(keys)}")
+    return notes
+
+
+def _table(manifest: Manifest) -> str:
+    head = ("dataset", "format", "action space", "robot type", "Hz", "share")
+    rows = [
+        (d.name, d.source.format, d.action_space, d.robot_type, f"{d.control_hz:g}", f"{d.share:.4f}")
+        for d in manifest.datasets
+    ]
+    rows.append(("total", "", "", "", "", f"{sum(d.share for d in manifest.datasets):.4f}"))
+    widths = [max(len(r[i]) for r in [head, *rows]) for i in range(len(head))]
+    fmt = "  ".join(f"{{:<{w}}}" for w in widths)
+    lines = [fmt.format(*head), fmt.format(*("-" * w for w in widths))]
+    lines += [fmt.format(*r) for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m flower_data.manifest", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    check = sub.add_parser("check", help="validate manifests and print a summary table")
+    check.add_argument("files", nargs="+")
+    check.add_argument("--data-root", default=None, help="sets ${DATA_ROOT}")
+    check.add_argument("--no-sources", action="store_true", help="check structure only, do not open sources")
+    args = parser.parse_args(argv)
+    status = 0
+    for f in args.files:
+        try:
+            m = load_manifest(f, data_root=args.data_root)
+            notes = [] if args.no_sources else check_sources(m, allow_unresolved=True)
+        except ManifestError as e:
+            print(f"error: {e}", file=sys.stderr)
+            status = 1
+            continue
+        print(f"{f}: soup {m.name!r}, {len(m.datasets)} datasets, chunk {m.chunk_length}, images {m.image_size}")
+        print(_table(m))
+        for n in notes:
+            print(f"  note: {n}")
+        print()
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
