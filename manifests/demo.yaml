@@ -1,0 +1,96 @@
+# The demo soup: the same eight datasets as flower_soup.yaml, pointing at the synthetic twins
+# that `python -m flower_data.synth --out data/demo` writes (make demo does it). Same weights,
+# transforms, rates and action spaces; only the paths differ (DATA_ROOT, default data/demo).
+name: demo
+chunk_length: 20
+image_size: [224, 224]
+seed: 0
+datasets:
+  - name: bridge_dataset
+    weight: 28.62
+    source: {format: rlds, path: "${DATA_ROOT:-data/demo}/bridge_dataset/1.0.0", split: train}
+    robot_type: WidowX
+    action_space: eef_delta
+    control_hz: 5
+    standardize: bridge
+    images: {primary: observation/image_0}
+    proprio: observation/state
+    language: language_instruction
+
+  - name: fractal20220817_data
+    weight: 24.68
+    source: {format: rlds, path: "${DATA_ROOT:-data/demo}/fractal20220817_data/0.1.0", split: train}
+    robot_type: Google Robot
+    action_space: eef_delta
+    control_hz: 3
+    standardize: fractal
+    images: {primary: observation/image}
+    proprio: observation/base_pose_tool_reached
+    language: observation/natural_language_instruction
+
+  - name: droid
+    weight: 23.50
+    source: {format: rlds, path: "${DATA_ROOT:-data/demo}/droid/1.0.1", split: train}
+    robot_type: Franka Panda
+    action_space: joint_pos
+    control_hz: 15
+    standardize: droid
+    images: {primary: observation/exterior_image_1_left}
+    proprio: observation/joint_position
+    language: language_instruction
+
+  - name: cmu_play_fusion
+    weight: 6.15
+    source: {format: rlds, path: "${DATA_ROOT:-data/demo}/cmu_play_fusion/0.1.0", split: train}
+    robot_type: Franka Panda
+    action_space: eef_delta
+    control_hz: 5
+    standardize: cmu_play_fusion
+    transform_options: {selection: upstream}
+    images: {primary: observation/image}
+    proprio: observation/state
+    language: language_instruction
+
+  - name: dobbe
+    weight: 5.94
+    source: {format: rlds, path: "${DATA_ROOT:-data/demo}/dobbe/0.1.0", split: train}
+    robot_type: Hello Stretch
+    action_space: eef_delta
+    control_hz: 3.75
+    standardize: dobbe
+    images: {primary: observation/wrist_image}
+    proprio: observation/state
+    language: language_instruction
+
+  - name: libero_10_no_noops
+    weight: 4.41
+    source: {format: rlds, path: "${DATA_ROOT:-data/demo}/libero_10_no_noops/1.0.0", split: train}
+    robot_type: Franka Panda
+    action_space: eef_delta
+    control_hz: 20
+    standardize: libero
+    images: {primary: observation/image}
+    proprio: observation/state
+    language: language_instruction
+
+  - name: libero_goal_no_noops
+    weight: 4.07
+    source: {format: rlds, path: "${DATA_ROOT:-data/demo}/libero_goal_no_noops/1.0.0", split: train}
+    robot_type: Franka Panda
+    action_space: eef_delta
+    control_hz: 20
+    standardize: libero
+    images: {primary: observation/image}
+    proprio: observation/state
+    language: language_instruction
+
+  - name: real_kitchen_lang
+    weight: 2.64
+    source: {format: zarr, path: "${DATA_ROOT:-data/demo}/real_kitchen_lang.zarr"}
+    robot_type: Franka Panda
+    action_space: joint_pos
+    control_hz: 6
+    standardize: kitchen
+    images: {primary: image_top}
+    proprio: joint_state
+    language: language_instruction

@@ -1,0 +1,188 @@
+"""Manifest loading and validation: every rule fails with a message naming file, entry and field."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from flower_data.standardize import TRANSFORMS
+
+from flower_data.action_spaces import BUILTIN_SPACES, ActionSpace, ActionSpaceRegistry
+from flower_data.manifest import ManifestError, check_sources, interpolate, load_manifest, main
+from flower_data.sources import READERS
+
+MANIFESTS = sorted(Path(__file__).resolve().parents[1].joinpath("manifests").glob("*.yaml"))
+
+
+def _entry(**over):
+    e = {
+        "name": "arm_a",
+        "weight": 3.0,
+        "source": {"format": "zarr", "path": "${DATA_ROOT:-/nonexistent}/a.zarr"},
+        "robot_type": "Franka Panda",
+        "action_space": "joint_pos",
+        "control_hz": 10,
+        "images": {"primary": "image_top"},
+        "language": "language_instruction",
+    }
+    e.update(over)
+    return e
+
+
+def _write(tmp_path: Path, doc: dict) -> Path:
+    p = tmp_path / "m.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return p
+
+
+def _doc(*entries, **top):
+    d = {"name": "t", "datasets": list(entries) or [_entry()]}
+    d.update(top)
+    return d
+
+
+def test_shares_and_interpolation(tmp_path):
+    doc = _doc(_entry(), _entry(name="arm_b", weight=1.0, source={"format": "zarr", "path": "${MY_ROOT}/b.zarr"}))
+    m = load_manifest(_write(tmp_path, doc), data_root="/data/x", env={"MY_ROOT": "/elsewhere"})
+    assert [d.share for d in m.datasets] == [0.75, 0.25]
+    assert m.datasets[0].source.path == "/data/x/a.zarr"
+    assert m.datasets[1].source.path == "/elsewhere/b.zarr"
+    assert m.datasets[0].source.unresolved == ()
+    # Unset with a default: the default; unset without one: left in place and reported.
+    assert interpolate("${A:-d}/x", {}) == ("d/x", ())
+    assert interpolate("${A}/x", {}) == ("${A}/x", ("A",))
+    assert interpolate("${A:-d}/${B}", {"A": "a", "B": "b"}) == ("a/b", ())
+
+
+def test_frozen_records(tmp_path):
+    m = load_manifest(_write(tmp_path, _doc()), env={})
+    with pytest.raises(AttributeError):
+        m.datasets[0].weight = 2.0  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    ("doc", "needles"),
+    [
+        (_doc(_entry(colour="red")), ["dataset 'arm_a'", "unknown key", "colour"]),
+        (_doc(surprise=1), ["unknown top-level key", "surprise"]),
+        (_doc(_entry(), _entry()), ["dataset 'arm_a'", "'name'", "duplicate"]),
+        (_doc(_entry(weight=0)), ["dataset 'arm_a'", "'weight'", "positive"]),
+        (_doc(_entry(weight=-1.5)), ["dataset 'arm_a'", "'weight'", "positive"]),
+        (_doc(_entry(weight=float("nan"))), ["dataset 'arm_a'", "'weight'", "finite"]),
+        (_doc(_entry(weight=float("inf"))), ["dataset 'arm_a'", "'weight'", "finite"]),
+        (_doc(_entry(weight="lots")), ["dataset 'arm_a'", "'weight'", "number"]),
+        (_doc(_entry(weight=True)), ["dataset 'arm_a'", "'weight'", "number"]),
+        (_doc(_entry(action_space="tentacle")), ["dataset 'arm_a'", "'action_space'", "unknown action space"]),
+        (_doc(_entry(standardize="magic")), ["dataset 'arm_a'", "'standardize'", "unknown transform", "bridge"]),
+        (_doc(_entry(images={"belly": "cam"})), ["dataset 'arm_a'", "'images'", "unknown image view", "belly"]),
+        (_doc(_entry(images={"wrist": "cam"})), ["dataset 'arm_a'", "'images'", "primary"]),
+        (
+            _doc(_entry(source={"format": "parquet", "path": "/x"})),
+            ["dataset 'arm_a'", "'source.format'", "unknown source format", "rlds"],
+        ),
+        (_doc(_entry(source={"format": "zarr"})), ["dataset 'arm_a'", "'source.path'"]),
+        (_doc(_entry(control_hz=0)), ["dataset 'arm_a'", "'control_hz'"]),
+        ({"name": "t", "datasets": []}, ["'datasets'", "non-empty"]),
+        ({"name": "t"}, ["'datasets'", "non-empty"]),
+        (_doc(_entry(robot_type="")), ["dataset 'arm_a'", "'robot_type'"]),
+        (_doc({k: v for k, v in _entry().items() if k != "language"}), ["dataset 'arm_a'", "'language'", "required"]),
+        (_doc(chunk_length=0), ["'chunk_length'"]),
+        (_doc(image_size=[224]), ["'image_size'"]),
+        (_doc(action_spaces={"arm7": {"dim": 7, "gripper": [9]}}), ["action_spaces", "arm7", "gripper index 9"]),
+        (_doc(action_spaces={"arm7": {"dims": 7}}), ["action_spaces", "arm7", "unknown key"]),
+    ],
+)
+def test_bad_manifest_names_the_field(tmp_path, doc, needles):
+    path = _write(tmp_path, doc)
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, env={})
+    msg = str(err.value)
+    assert msg.startswith(str(path)), msg
+    for needle in needles:
+        assert needle in msg, (needle, msg)
+
+
+def test_missing_path_and_unresolved_variable(tmp_path):
+    m = load_manifest(_write(tmp_path, _doc()), data_root=str(tmp_path / "absent"), env={})
+    with pytest.raises(ManifestError, match=r"dataset 'arm_a': field 'source.path': missing path"):
+        check_sources(m)
+    doc = _doc(_entry(source={"format": "zarr", "path": "${NOT_SET_ROOT}/a.zarr"}))
+    m = load_manifest(_write(tmp_path, doc), env={})
+    with pytest.raises(ManifestError, match=r"NOT_SET_ROOT"):
+        check_sources(m)
+    assert check_sources(m, allow_unresolved=True) == ["arm_a: path not checked, NOT_SET_ROOT not set"]
+
+
+def test_manifest_action_spaces_add_and_override(tmp_path):
+    doc = _doc(
+        _entry(action_space="arm6"),
+        action_spaces={
+            "arm6": {"dim": 6, "gripper": [5], "kind": "absolute"},
+            "eef_delta": {"dim": 7, "gripper": [6], "kind": "relative"},
+        },
+    )
+    m = load_manifest(_write(tmp_path, doc), env={})
+    arm6 = m.action_spaces["arm6"]
+    assert arm6.dim == 6 and arm6.gripper == (5,) and arm6.kind == "absolute"
+    np.testing.assert_array_equal(arm6.norm_mask(), [1, 1, 1, 1, 1, 0])
+    assert "joint_pos_bimanual" in m.action_spaces
+    assert m.used_action_spaces() == ["arm6"]
+
+
+def test_builtin_action_spaces():
+    eef, joint, bi = (BUILTIN_SPACES[k] for k in ("eef_delta", "joint_pos", "joint_pos_bimanual"))
+    assert (eef.dim, joint.dim, bi.dim) == (7, 8, 14)
+    np.testing.assert_array_equal(eef.norm_mask(), [True] * 6 + [False])
+    # Relative dims pad with zero motion, the gripper repeats; absolute spaces repeat everything.
+    np.testing.assert_array_equal(eef.pad_repeat_mask(), [False] * 6 + [True])
+    np.testing.assert_array_equal(joint.pad_repeat_mask(), [True] * 8)
+    np.testing.assert_array_equal(np.flatnonzero(~bi.norm_mask()), [6, 13])
+    assert ActionSpace.from_dict(bi.to_dict()) == bi
+    with pytest.raises(KeyError, match="unknown action space 'x'"):
+        ActionSpaceRegistry()["x"]
+
+
+@pytest.mark.parametrize("path", MANIFESTS, ids=[p.name for p in MANIFESTS])
+def test_every_shipped_manifest_validates(path):
+    m = load_manifest(path, env={})
+    assert math.isclose(sum(d.share for d in m.datasets), 1.0)
+    for d in m.datasets:
+        assert d.action_space in m.action_spaces
+        assert d.standardize is None or d.standardize in TRANSFORMS
+        assert d.source.format in READERS
+
+
+def test_flower_soup_is_the_papers():
+    m = load_manifest(MANIFESTS[0].parent / "flower_soup.yaml", env={})
+    paper = {
+        "bridge_dataset": 28.62,
+        "fractal20220817_data": 24.68,
+        "droid": 23.50,
+        "cmu_play_fusion": 6.15,
+        "dobbe": 5.94,
+        "libero_10_no_noops": 4.41,
+        "libero_goal_no_noops": 4.07,
+        "real_kitchen_lang": 2.64,
+    }
+    assert {d.name: d.weight for d in m.datasets} == paper
+    assert {d.name for d in m.datasets if d.action_space == "joint_pos"} == {"droid", "real_kitchen_lang"}
+    assert {d.name: d.control_hz for d in m.datasets}["fractal20220817_data"] == 3
+    # 74% delta-EEF, 26% joint (FLOWER.md).
+    assert sum(d.share for d in m.datasets if d.action_space == "eef_delta") == pytest.approx(0.7387, abs=1e-3)
+    demo = load_manifest(MANIFESTS[0].parent / "demo.yaml", env={})
+    assert [(d.name, d.weight, d.standardize) for d in demo.datasets] == [
+        (d.name, d.weight, d.standardize) for d in m.datasets
+    ]
+
+
+def test_check_command(tmp_path, capsys):
+    flower = str(MANIFESTS[0].parent / "flower_soup.yaml")
+    assert main(["check", flower, "--no-sources"]) == 0
+    out = capsys.readouterr().out
+    assert "bridge_dataset" in out and "0.2862" in out and "1.0000" in out
+    bad = _write(tmp_path, _doc(_entry(weight=-1)))
+    assert main(["check", str(bad)]) == 1
+    assert "field 'weight'" in capsys.readouterr().err
