@@ -1,0 +1,359 @@
+"""FlowerPolicy: Florence-2 context + Global-AdaLN Flow Transformer trained with rectified flow.
+
+Legend: B batch, H chunk length, A padded action width (Dmax), S context tokens, E Florence text
+width, D flow_dim, P padded proprio width.
+
+Batch keys consumed (the DESIGN.md batch contract; a plain dict):
+
+    images          {view: uint8 [B, 3, h, w]}   the views named in config.image_views
+    prompt          list[str]                     "Agent Type: ..., Action Space: ..., Task: ..."
+    action_space    int64 [B]                     index into the model's action-space list
+    control_hz      float32 [B]                   true per-sample control rate
+    actions         float32 [B, H, A]             training only; zero beyond each sample's dims
+    action_dim_mask bool [B, A]                   optional; must equal the mask implied by action_space
+    actions_valid   bool [B, H]                   optional; used when config.mask_invalid_steps
+    proprio, proprio_mask  float32 / bool [B, P]  only when config.proprio_dim > 0
+    dataset         int64 [B]                     only for `unnormalize`
+
+Trainer API:
+
+    out = policy(batch, generator=g)        # train mode: {'loss': scalar, 'loss_per_sample': [B], 't': [B]}
+    actions_BHA = policy.sample(batch, steps=4, generator=g)       # clamped to [-1, 1], 0 beyond dims
+    policy.parameter_groups("vlm", weight_decay) / ("flow", weight_decay)  # two AdamW optimisers
+    policy.save_pretrained(dir); FlowerPolicy.from_pretrained(dir)
+    policy.unnormalize(actions_BHA, batch["dataset"])
+
+Stages: VLM context ctx_BSE -> projection (RMSNorm→Linear or Linear→RMSNorm) ctx_BSD; condition
+c_BD = LN(time emb) + LN(frequency emb) [+ LN(proprio emb)] with parameter-free LayerNorms;
+action tokens x_BHD from the space's encoder; N FlowBlocks; the space's decoder -> v_BHA.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+from transformers import AutoTokenizer, Florence2Config, PreTrainedTokenizerBase
+
+from flower_train.config import ModelConfig
+from flower_train.model.action_heads import ActionHeads, ActionSpaceSpec, GlobalAdaLN, coerce_action_spaces
+from flower_train.model.flow_transformer import FlowTransformer, LowRankAdaLN, SinusoidEmbedder, stateless_layer_norm
+from flower_train.model.rectified_flow import euler_sample, flow_loss, interpolate, loss_mask, sample_time
+from flower_train.model.vlm import FlorenceVLM, florence2_config, image_list, load_tokenizer, tokenize_prompts
+
+CHECKPOINT_FORMAT = "flower_policy"
+CHECKPOINT_VERSION = 1
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+TOKENIZER_DIR = "tokenizer"
+
+
+class ContextProjection(nn.Module):
+    """VLM width E -> flow width D: RMSNorm then bias-free Linear, or the paper's reverse order."""
+
+    def __init__(self, width: int, dim: int, order: str) -> None:
+        super().__init__()
+        self.order = order
+        self.norm = nn.RMSNorm(width if order == "norm_linear" else dim, eps=1e-6)
+        self.linear = nn.Linear(width, dim, bias=False)
+
+    def forward(self, ctx_BSE: torch.Tensor) -> torch.Tensor:
+        if self.order == "norm_linear":
+            return self.linear(self.norm(ctx_BSE))
+        return self.norm(self.linear(ctx_BSE))
+
+
+def build_vlm(config: ModelConfig) -> FlorenceVLM:
+    """Real weights through `from_pretrained` when config.vlm_weights is set, else random from vlm_arch."""
+    if config.vlm_weights is not None:
+        return FlorenceVLM.from_pretrained(config.vlm_weights, pixel_norm=config.pixel_norm)
+    return FlorenceVLM(florence2_config(config.vlm_arch), pixel_norm=config.pixel_norm)
+
+
+def _coerce_statistics(statistics: Mapping[str, Any] | None) -> dict[str, Any]:
+    stats = json.loads(json.dumps(dict(statistics or {})))  # a JSON-able deep copy
+    for name, entry in stats.items():
+        act = entry.get("action") if isinstance(entry, dict) else None
+        if not isinstance(act, dict) or not {"q01", "q99"} <= set(act):
+            raise ValueError(f"statistics[{name!r}] needs an 'action' entry with 'q01' and 'q99'")
+        if len(act["q01"]) != len(act["q99"]) or len(act.get("mask", act["q01"])) != len(act["q01"]):
+            raise ValueError(f"statistics[{name!r}]['action']: q01, q99 and mask lengths differ")
+    return stats
+
+
+class FlowerPolicy(nn.Module):
+    """The FLOWER vision-language-action policy (see module docstring for the batch contract)."""
+
+    def __init__(
+        self,
+        config: ModelConfig,
+        action_spaces: Sequence[ActionSpaceSpec | Mapping[str, Any]],
+        statistics: Mapping[str, Any] | None = None,
+        *,
+        dataset_names: Sequence[str] | None = None,
+        tokenizer: PreTrainedTokenizerBase | None = None,
+        vlm: FlorenceVLM | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.action_spaces = coerce_action_spaces(action_spaces)
+        self.statistics = _coerce_statistics(statistics)
+        self.dataset_names = list(dataset_names) if dataset_names is not None else list(self.statistics)
+        missing = [d for d in self.statistics if d not in self.dataset_names]
+        if missing:
+            raise ValueError(f"statistics name datasets {missing} that dataset_names lacks")
+        self.tokenizer = tokenizer if tokenizer is not None else load_tokenizer(config.tokenizer or config.vlm_weights)
+        self.vlm = vlm if vlm is not None else build_vlm(config)
+        vocab = self.vlm.florence_config.text_config.vocab_size
+        if len(self.tokenizer) > vocab:
+            raise ValueError(f"tokenizer has {len(self.tokenizer)} tokens but the VLM embeds only {vocab}")
+
+        D = config.flow_dim
+        self.cond_proj = ContextProjection(self.vlm.width, D, config.projection_order)
+        self.context_dropout = nn.Dropout(config.context_dropout)
+        self.time_embedder = SinusoidEmbedder(D, config.time_features, scale=1000.0, max_period=10000.0)
+        self.freq_embedder = SinusoidEmbedder(D, config.time_features, scale=1.0, max_period=1000.0)
+        self.heads = ActionHeads(
+            self.action_spaces, dim=D, global_signals=config.global_adaln_signals, proprio_dim=config.proprio_dim
+        )
+        self.flow = FlowTransformer(
+            dim=D,
+            layers=config.flow_layers,
+            heads=config.flow_heads,
+            mlp_hidden=config.swiglu_hidden,
+            adaln_rank=config.adaln_rank,
+            rope_theta=config.rope_theta,
+            attn_dropout=config.attn_dropout,
+            resid_dropout=config.resid_dropout,
+            mlp_dropout=config.mlp_dropout,
+        )
+
+    # ----------------------------------------------------------------------------- stages
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.cond_proj.linear.weight.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.cond_proj.linear.weight.device
+
+    def encode_context(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Projected VLM context ctx_BSD and its boolean mask ctx_mask_BS (True = real token)."""
+        images = image_list(batch["images"], self.config.image_views)
+        ids_BP, len_B = tokenize_prompts(self.tokenizer, batch["prompt"], self.config.prompt_tokens, self.device)
+        if len(batch["prompt"]) != images[0].shape[0]:
+            raise ValueError(f"batch has {len(batch['prompt'])} prompts but {images[0].shape[0]} images")
+        ctx_BSE, mask_BS = self.vlm(images, ids_BP, len_B)
+        return self.context_dropout(self.cond_proj(ctx_BSE.to(self.dtype))), mask_BS
+
+    def condition(self, batch: Mapping[str, Any], t_B: torch.Tensor) -> torch.Tensor:
+        """c_BD: sum of parameter-free-LayerNormed time, control-frequency and proprio embeddings."""
+        hz_B = torch.as_tensor(batch["control_hz"], device=self.device, dtype=torch.float32).reshape(-1)
+        c_BD = stateless_layer_norm(self.time_embedder(t_B.to(self.device)))
+        c_BD = c_BD + stateless_layer_norm(self.freq_embedder(hz_B))
+        if self.config.proprio_dim:
+            proprio = batch.get("proprio")
+            if proprio is not None:
+                mask = batch.get("proprio_mask")
+                mask = torch.ones_like(proprio, dtype=torch.bool) if mask is None else mask
+                p_BD = self.heads.encode_proprio(
+                    proprio.to(self.device), mask.to(self.device), self._spaces(batch), self.dtype
+                )
+                # LN of an all-zero row stays zero, so samples without proprio add nothing.
+                c_BD = c_BD + stateless_layer_norm(p_BD)
+        return c_BD
+
+    def velocity_from_context(
+        self,
+        z_BHA: torch.Tensor,
+        t_B: torch.Tensor,
+        ctx_BSD: torch.Tensor,
+        ctx_mask_BS: torch.Tensor,
+        batch: Mapping[str, Any],
+    ) -> torch.Tensor:
+        """Predicted velocity v_BHA (float32, zero beyond each sample's dims)."""
+        space_B = self._spaces(batch)
+        c_BD = self.condition(batch, t_B)
+        x_BHD = self.heads.encode(z_BHA, space_B, self.dtype)
+        global_B6D = self.heads.global_modulation(c_BD, space_B)
+        x_BHD = self.flow(x_BHD, c_BD, global_B6D, ctx_BSD, ctx_mask_BS)
+        return self.heads.decode(x_BHD, space_B, z_BHA.shape[2])
+
+    def velocity(self, batch: Mapping[str, Any], z_BHA: torch.Tensor, t_B: torch.Tensor) -> torch.Tensor:
+        """v_BHA for given noisy actions and times (encodes the context; for tests and analysis)."""
+        ctx_BSD, mask_BS = self.encode_context(batch)
+        return self.velocity_from_context(z_BHA.to(self.device), t_B.to(self.device), ctx_BSD, mask_BS, batch)
+
+    # ----------------------------------------------------------------------------- train / sample
+    def forward(self, batch: Mapping[str, Any], *, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Rectified-flow loss. Returns {'loss': scalar, 'loss_per_sample': [B], 't': [B]}.
+
+        `generator` (on the model's device) seeds t and ε; dropout uses the global RNG.
+        """
+        a_BHA = batch["actions"].to(self.device, torch.float32)
+        B, H, A = a_BHA.shape
+        space_B = self._spaces(batch)
+        dim_mask_BA = self._dim_mask(batch, space_B, A)
+        steps_BH = batch["actions_valid"].to(self.device) if self.config.mask_invalid_steps else None
+        t_B = sample_time(self.config.time_sampling, B, generator=generator, device=self.device)
+        eps_BHA = torch.randn(B, H, A, generator=generator, device=self.device) * dim_mask_BA[:, None, :]
+        a_BHA = a_BHA * dim_mask_BA[:, None, :]
+        z_BHA = interpolate(a_BHA, eps_BHA, t_B)
+        ctx_BSD, mask_BS = self.encode_context(batch)
+        v_BHA = self.velocity_from_context(z_BHA, t_B, ctx_BSD, mask_BS, batch)
+        loss, per_sample_B = flow_loss(v_BHA, a_BHA, eps_BHA, loss_mask(dim_mask_BA, steps_BH, H))
+        return {"loss": loss, "loss_per_sample": per_sample_B, "t": t_B}
+
+    @torch.no_grad()
+    def sample(
+        self,
+        batch: Mapping[str, Any],
+        *,
+        steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        chunk_length: int | None = None,
+    ) -> torch.Tensor:
+        """Euler-sampled normalised actions [B, H, A], clamped to [-1, 1], zero beyond each sample's dims.
+
+        H: noise's, else chunk_length, else batch['actions'].shape[1], else config.chunk_length.
+        A: noise's, else batch['action_dim_mask'].shape[1], else the widest action space.
+        The context is encoded once and reused by every step.
+        """
+        space_B = self._spaces(batch)
+        B = space_B.shape[0]
+        if noise is None:
+            H = chunk_length or (batch["actions"].shape[1] if "actions" in batch else self.config.chunk_length)
+            A = batch["action_dim_mask"].shape[1] if "action_dim_mask" in batch else self.heads.max_action_dim
+            noise = torch.randn(B, H, A, generator=generator, device=self.device)
+        noise = noise.to(self.device, torch.float32)
+        dim_mask_BA = self._dim_mask(batch, space_B, noise.shape[2])
+        ctx_BSD, mask_BS = self.encode_context(batch)
+
+        def v(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self.velocity_from_context(z, t, ctx_BSD, mask_BS, batch)
+
+        return euler_sample(v, noise, steps or self.config.sampling_steps, dim_mask_BA)
+
+    def _spaces(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        space_B = torch.as_tensor(batch["action_space"]).to(self.device)
+        self.heads.check_spaces(space_B)
+        return space_B
+
+    def _dim_mask(self, batch: Mapping[str, Any], space_B: torch.Tensor, width: int) -> torch.Tensor:
+        if width < self.heads.max_action_dim and bool((self.heads.space_dims[space_B] > width).any()):
+            raise ValueError(f"action width {width} is narrower than the batch's action spaces")
+        mask_BA = self.heads.dim_mask(space_B, width)
+        given = batch.get("action_dim_mask")
+        if given is not None and not torch.equal(given.to(self.device, torch.bool), mask_BA):
+            raise ValueError("batch['action_dim_mask'] disagrees with the dims of batch['action_space']")
+        return mask_BA
+
+    # ----------------------------------------------------------------------------- normalisation
+    def unnormalize(self, actions_BHA: torch.Tensor, dataset: torch.Tensor | Sequence[int | str]) -> torch.Tensor:
+        """Invert clip(2·(x−q01)/(q99−q01+1e-8)−1, −1, 1) on each dataset's masked dims; others untouched."""
+        out = actions_BHA.detach().float().clone()
+        keys = dataset.tolist() if isinstance(dataset, torch.Tensor) else list(dataset)
+        if len(keys) != out.shape[0]:
+            raise ValueError(f"unnormalize got {len(keys)} dataset ids for {out.shape[0]} samples")
+        for b, key in enumerate(keys):
+            name = self.dataset_names[key] if isinstance(key, int) else key
+            if name not in self.statistics:
+                raise ValueError(f"no statistics for dataset {name!r}; have {sorted(self.statistics)}")
+            act = self.statistics[name]["action"]
+            q01 = torch.tensor(act["q01"], dtype=torch.float32, device=out.device)
+            q99 = torch.tensor(act["q99"], dtype=torch.float32, device=out.device)
+            mask = torch.tensor(act.get("mask", [True] * len(q01)), dtype=torch.bool, device=out.device)
+            d = q01.shape[0]
+            raw = (out[b, :, :d] + 1.0) / 2.0 * (q99 - q01 + 1e-8) + q01
+            out[b, :, :d] = torch.where(mask, raw, out[b, :, :d])
+        return out
+
+    # ----------------------------------------------------------------------------- parameters
+    def named_vlm_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
+        """Trainable VLM parameters (DaViT, projector, text encoder); the <Flow> token is frozen."""
+        for name, p in self.named_parameters():
+            if name.startswith("vlm.") and p.requires_grad:
+                yield name, p
+
+    def named_flow_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
+        """Trainable non-VLM parameters (projection, embedders, heads, AdaLN, Flow Transformer)."""
+        for name, p in self.named_parameters():
+            if not name.startswith("vlm.") and p.requires_grad:
+                yield name, p
+
+    def vlm_parameters(self) -> list[nn.Parameter]:
+        return [p for _, p in self.named_vlm_parameters()]
+
+    def flow_parameters(self) -> list[nn.Parameter]:
+        return [p for _, p in self.named_flow_parameters()]
+
+    def no_weight_decay_names(self) -> set[str]:
+        """Biases, norm weights, AdaLN (global controllers and block adapters) and embedding tables."""
+        names = {n for n, p in self.named_parameters() if p.ndim < 2}
+        for mod_name, mod in self.named_modules():
+            if isinstance(mod, GlobalAdaLN | LowRankAdaLN | nn.Embedding):
+                names |= {f"{mod_name}.{n}" for n, _ in mod.named_parameters()}
+        return names
+
+    def parameter_groups(self, part: str, weight_decay: float) -> list[dict[str, Any]]:
+        """AdamW groups for 'vlm' or 'flow': [{decayed params, weight_decay}, {the rest, 0.0}]."""
+        if part not in ("vlm", "flow"):
+            raise ValueError(f"part must be 'vlm' or 'flow', got {part!r}")
+        named = self.named_vlm_parameters() if part == "vlm" else self.named_flow_parameters()
+        skip = self.no_weight_decay_names()
+        decay, no_decay = [], []
+        for name, p in named:
+            (no_decay if name in skip else decay).append(p)
+        return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+    # ----------------------------------------------------------------------------- checkpoints
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write model.safetensors, config.json (model config, Florence-2 config, action spaces,
+        dataset names, statistics) and tokenizer/, so the checkpoint is usable without the soup."""
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        save_file(tensors, str(out / WEIGHTS_FILE), metadata={"format": CHECKPOINT_FORMAT})
+        meta = {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "model": self.config.to_dict(),
+            "florence2": self.vlm.florence_config.to_dict(),
+            "action_spaces": [s.to_dict() for s in self.action_spaces],
+            "dataset_names": self.dataset_names,
+            "statistics": self.statistics,
+        }
+        (out / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=False))
+        self.tokenizer.save_pretrained(str(out / TOKENIZER_DIR))
+        return out
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path, *, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> FlowerPolicy:
+        """Rebuild from a `save_pretrained` directory; no Florence-2 download (its config travels along)."""
+        src = Path(directory)
+        meta = json.loads((src / CONFIG_FILE).read_text())
+        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("format_version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"{src / CONFIG_FILE}: expected format {CHECKPOINT_FORMAT!r} v{CHECKPOINT_VERSION}, "
+                f"got {meta.get('format')!r} v{meta.get('format_version')}"
+            )
+        config = ModelConfig.from_dict(meta["model"])
+        vlm = FlorenceVLM(Florence2Config.from_dict(meta["florence2"]), pixel_norm=config.pixel_norm)
+        policy = cls(
+            config,
+            meta["action_spaces"],
+            meta["statistics"],
+            dataset_names=meta["dataset_names"],
+            tokenizer=AutoTokenizer.from_pretrained(str(src / TOKENIZER_DIR)),
+            vlm=vlm,
+        )
+        policy.load_state_dict(load_file(str(src / WEIGHTS_FILE)), strict=True)
+        return policy.to(device=device, dtype=dtype) if (device or dtype) else policy
