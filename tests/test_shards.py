@@ -1,0 +1,215 @@
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import tarfile
+
+import numpy as np
+import pytest
+import webdataset as wds
+from PIL import Image
+
+from flower_data.shards import (
+    ShardFormatError,
+    ShardInfo,
+    ShardSample,
+    decode_sample,
+    encode_sample,
+    read_shard,
+    sample_key,
+    shard_name,
+    verify_shard,
+    write_shard,
+)
+
+
+def _jpeg(seed: int) -> bytes:
+    rng = np.random.default_rng(seed)
+    buf = io.BytesIO()
+    Image.fromarray(rng.integers(0, 255, (8, 8, 3), dtype=np.uint8)).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def _sample(episode: int, step: int, *, proprio: bool = True, horizon: int = 4, dim: int = 7) -> ShardSample:
+    rng = np.random.default_rng(episode * 1000 + step)
+    valid = np.arange(horizon) < horizon - step
+    return ShardSample(
+        key=sample_key(episode, step),
+        images={"primary": _jpeg(step), "wrist": _jpeg(step + 100)},
+        actions=rng.uniform(-1, 1, (horizon, dim)).astype(np.float32),
+        actions_valid=valid,
+        proprio=rng.uniform(-1, 1, 5).astype(np.float32) if proprio else None,
+        meta={
+            "dataset": "bridge_dataset",
+            "robot_type": "WidowX",
+            "action_space": "eef_delta",
+            "language": "put the spoon in the pot ☕",
+            "episode": episode,
+            "step": step,
+            "episode_length": 3,
+            "control_hz": 5.0,
+        },
+    )
+
+
+def _same(a: ShardSample, b: ShardSample) -> None:
+    assert a.key == b.key
+    assert dict(a.images) == dict(b.images)
+    assert a.actions.dtype == b.actions.dtype == np.float32
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert a.actions_valid.dtype == np.bool_
+    np.testing.assert_array_equal(a.actions_valid, b.actions_valid)
+    if a.proprio is None:
+        assert b.proprio is None
+    else:
+        assert b.proprio is not None
+        np.testing.assert_array_equal(a.proprio, b.proprio)
+    assert dict(a.meta) == dict(b.meta)
+
+
+def test_encode_members_and_values() -> None:
+    s = _sample(12, 1)
+    d = encode_sample(s)
+    assert set(d) == {
+        "__key__",
+        "primary.jpg",
+        "wrist.jpg",
+        "actions.npy",
+        "actions_valid.npy",
+        "proprio.npy",
+        "meta.json",
+    }
+    assert d["__key__"] == "000000012_00001"
+    a = np.load(io.BytesIO(d["actions.npy"]), allow_pickle=False)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(a, s.actions)
+    assert json.loads(d["meta.json"])["language"] == "put the spoon in the pot ☕"  # type: ignore[arg-type]
+    assert "proprio.npy" not in encode_sample(_sample(1, 0, proprio=False))
+    _same(decode_sample(d), s)
+
+
+def test_write_read_round_trip_and_deterministic(tmp_path) -> None:
+    samples = [_sample(e, t, proprio=e != 2) for e in (3, 1, 2) for t in range(3)]
+    info = write_shard(tmp_path / "a" / "x-train-000000.tar", samples, name="x/x-train-000000.tar")
+    data = (tmp_path / "a" / "x-train-000000.tar").read_bytes()
+    assert info == ShardInfo(
+        name="x/x-train-000000.tar", samples=9, bytes=len(data), sha256=hashlib.sha256(data).hexdigest()
+    )
+    back = list(read_shard(tmp_path / "a" / "x-train-000000.tar"))
+    assert len(back) == len(samples)
+    for a, b in zip(samples, back, strict=True):
+        _same(a, b)
+    # same samples, another time and place: same bytes
+    info2 = write_shard(tmp_path / "b.tar", [_sample(e, t, proprio=e != 2) for e in (3, 1, 2) for t in range(3)])
+    assert (tmp_path / "b.tar").read_bytes() == data and info2.sha256 == info.sha256
+    # fixed tar metadata
+    with tarfile.open(tmp_path / "b.tar") as tf:
+        for m in tf.getmembers():
+            assert (m.mtime, m.uid, m.gid, m.uname, m.gname, m.mode) == (0, 0, 0, "flower", "flower", 0o444)
+    # no temp files left behind
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b.tar"]
+    assert verify_shard(tmp_path / "b.tar", info)
+    assert not verify_shard(tmp_path / "missing.tar", info)
+
+
+def test_webdataset_reads_our_shards(tmp_path) -> None:
+    samples = [_sample(5, t) for t in range(3)]
+    write_shard(tmp_path / "s.tar", samples)
+    got = [decode_sample(d) for d in wds.WebDataset(str(tmp_path / "s.tar"), shardshuffle=False)]
+    for a, b in zip(samples, got, strict=True):
+        _same(a, b)
+
+
+def test_verify_detects_corruption(tmp_path) -> None:
+    info = write_shard(tmp_path / "s.tar", [_sample(1, 0)])
+    raw = bytearray((tmp_path / "s.tar").read_bytes())
+    raw[600] ^= 1
+    (tmp_path / "s.tar").write_bytes(bytes(raw))
+    assert not verify_shard(tmp_path / "s.tar", info)
+    (tmp_path / "s.tar").write_bytes(bytes(raw[:-1]))
+    assert not verify_shard(tmp_path / "s.tar", info)
+
+
+def test_failed_write_leaves_nothing(tmp_path) -> None:
+    def gen():
+        yield _sample(1, 0)
+        raise RuntimeError("worker died")
+
+    with pytest.raises(RuntimeError):
+        write_shard(tmp_path / "s.tar", gen())
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(ValueError, match="twice"):
+        write_shard(tmp_path / "s.tar", [_sample(1, 0), _sample(1, 0)])
+    with pytest.raises(ValueError, match="no samples"):
+        write_shard(tmp_path / "s.tar", [])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_decode_errors_name_key_and_member() -> None:
+    d = encode_sample(_sample(4, 2))
+    pickled = io.BytesIO()
+    np.save(pickled, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    cases = {
+        "actions.npy": pickled.getvalue(),  # an object array must never be unpickled
+        "actions_valid.npy": b"garbage",
+        "meta.json": b"{not json",
+        "primary.jpg": b"\x89PNG....",
+    }
+    for member, payload in cases.items():
+        bad = dict(d)
+        bad[member] = payload
+        with pytest.raises(ShardFormatError) as ei:
+            decode_sample(bad)
+        assert ei.value.key == "000000004_00002" and ei.value.member == member
+        assert "000000004_00002" in str(ei.value) and member in str(ei.value)
+    missing = dict(d)
+    del missing["actions.npy"]
+    with pytest.raises(ShardFormatError, match=r"actions\.npy"):
+        decode_sample(missing)
+    wrong_dtype = dict(d)
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((4, 7), np.float64))
+    wrong_dtype["actions.npy"] = buf.getvalue()
+    with pytest.raises(ShardFormatError, match="float32"):
+        decode_sample(wrong_dtype)
+    extra = dict(d)
+    extra["weird.bin"] = b"x"
+    with pytest.raises(ShardFormatError, match=r"weird\.bin"):
+        decode_sample(extra)
+
+
+def test_read_shard_names_the_shard(tmp_path) -> None:
+    p = tmp_path / "bad.tar"
+    with tarfile.open(p, "w") as tf:
+        for name, data in (("000000001_00000.actions.npy", b"nope"), ("000000001_00000.meta.json", b"{}")):
+            ti = tarfile.TarInfo(name)
+            ti.size = len(data)
+            tf.addfile(ti, io.BytesIO(data))
+    with pytest.raises(ShardFormatError) as ei:
+        list(read_shard(p))
+    assert str(p) in str(ei.value) and "actions.npy" in str(ei.value)
+
+
+def test_sample_validation_and_names() -> None:
+    good = _sample(1, 0)
+    with pytest.raises(ValueError, match="key"):
+        ShardSample(
+            key="1.0", images={}, actions=good.actions, actions_valid=good.actions_valid, proprio=None, meta=good.meta
+        )
+    with pytest.raises(ValueError, match="float32"):
+        ShardSample(
+            key=good.key,
+            images={},
+            actions=good.actions.astype(np.float64),
+            actions_valid=good.actions_valid,
+            proprio=None,
+            meta=good.meta,
+        )
+    with pytest.raises(ValueError, match="meta lacks"):
+        ShardSample(
+            key=good.key, images={}, actions=good.actions, actions_valid=good.actions_valid, proprio=None, meta={}
+        )
+    assert shard_name("bridge_dataset", "train", 3) == "bridge_dataset/bridge_dataset-train-000003.tar"
+    with pytest.raises(ValueError):
+        shard_name("a/b", "train", 0)
+    assert sample_key(7, 12) == "000000007_00012"
