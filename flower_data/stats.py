@@ -94,6 +94,11 @@ def _rebin(h: _Hist, exp: int, start: int, nbins: int) -> np.ndarray:
     s = exp - h.exp
     assert s >= 0
     out = np.zeros(nbins, dtype=np.int64)
+    if s == 0:  # the common case while streaming: same grid, maybe a shifted window
+        off = h.start - start
+        assert off >= 0 and not h.counts[nbins - off :].any()
+        out[off:] = h.counts[: nbins - off]
+        return out
     nz = np.flatnonzero(h.counts)
     if nz.size == 0:
         return out
@@ -146,6 +151,10 @@ class RunningStats:
         other._m2 = ((x - other._mean) ** 2).sum(axis=0)
         other._min = x.min(axis=0)
         other._max = x.max(axis=0)
+        # A constant column's mean is its value exactly (summation would round it), and its M2 is 0.
+        const = other._min == other._max
+        other._mean[const] = other._min[const]
+        other._m2[const] = 0.0
         for d in range(self.dim):
             lo, hi = float(other._min[d]), float(other._max[d])
             if lo < hi:
