@@ -1,0 +1,437 @@
+"""The per-rank streaming loader: SoupStream (one stream's batches) and FlowerLoader (the rank's iterator).
+
+Each rank runs ``K = max(1, num_workers)`` logical streams; logical stream ``l`` produces exactly
+the rank's batches ``b`` with ``b % K == l`` and is a pure function of (seed, rank, world_size, K,
+l, its per-dataset positions). Every batch carries the positions of the stream that made it, so
+the main process knows, after each batch it hands out, where every stream stands: that is the
+whole resume state (see docs/streaming.md).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+import torch.utils.data
+
+from flower_data.soup import SoupDataset, SoupIndex, load_soup
+from flower_data.streaming.decode import Layout, SampleError, empty_batch, fill_row, finish_batch, parse_sample
+from flower_data.streaming.mixing import batch_choices
+from flower_data.streaming.partition import DatasetPartition, Window, elastic_position, worker_batches
+from flower_data.streaming.reader import Missing, RawSample, ShardCache, ShardReader, ShardRef
+
+log = logging.getLogger("flower_data.streaming")
+
+STATE_FORMAT = "flower-loader-state"
+STATE_VERSION = 1
+_TAG_AUGMENT = 0x617567
+_warned_shards: set[str] = set()  # per process: warn once per shard
+
+
+def _warn_once(url: str, message: str) -> None:
+    if url not in _warned_shards:
+        _warned_shards.add(url)
+        log.warning("%s (further faults in this shard are counted, not logged)", message)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoaderConfig:
+    """Everything that fixes a rank's batch sequence, plus how to reach the shards."""
+
+    batch_size: int
+    """Samples per batch on this rank."""
+    rank: int
+    """This process's rank (accelerator.process_index)."""
+    world_size: int
+    """Number of ranks (accelerator.num_processes)."""
+    num_workers: int
+    """DataLoader worker processes; 0 reads in the main process. Fixes streams_per_rank = max(1, it)."""
+    seed: int
+    """Seed of mixing, shard order, shuffle windows and augmentation."""
+    train: bool
+    """Augmentation on (training) or off (evaluation)."""
+    shuffle_buffer: int
+    """Shuffle window: samples held per dataset per stream."""
+    views: tuple[str, ...]
+    """Image views in every batch."""
+    cache_dir: str | None
+    """Where whole remote shards are cached (None: stream them)."""
+    cache_limit_bytes: int | None
+    """Size limit of the cache (least recently used shards are evicted); None = unlimited."""
+    retries: int
+    """Attempts per remote shard read before its samples are skipped as http_error."""
+    retry_delay: float
+    """Seconds before the first retry (doubling after each)."""
+    prefetch_factor: int
+    """Batches each worker prepares ahead."""
+    pin_memory: bool
+    """Pin batch memory (for GPU transfer)."""
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.world_size < 1 or not 0 <= self.rank < self.world_size:
+            raise ValueError(f"need 0 <= rank < world_size, got rank={self.rank} world_size={self.world_size}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.shuffle_buffer < 1:
+            raise ValueError(f"shuffle_buffer must be >= 1, got {self.shuffle_buffer}")
+        if not self.views:
+            raise ValueError("views must name at least one image view, e.g. ('primary',)")
+        if self.retries < 1:
+            raise ValueError(f"retries must be >= 1, got {self.retries}")
+
+    @property
+    def streams_per_rank(self) -> int:
+        return max(1, self.num_workers)
+
+
+def _layout(soup: SoupIndex, cfg: LoaderConfig) -> Layout:
+    return Layout(
+        views=cfg.views,
+        image_size=(int(soup.image_size[0]), int(soup.image_size[1])),
+        horizon=soup.chunk_length,
+        max_action_dim=soup.max_action_dim,
+        max_proprio_dim=soup.max_proprio_dim,
+    )
+
+
+def _refs(soup: SoupIndex, dataset: str) -> list[ShardRef]:
+    infos = soup.dataset(dataset).shards
+    return [
+        ShardRef(url=u, samples=i.samples, bytes=i.bytes, sha256=i.sha256, cache_name=i.name)
+        for u, i in zip(soup.shard_urls(dataset), infos, strict=True)
+    ]
+
+
+def _partition(
+    soup: SoupIndex, cfg: LoaderConfig, d: int, logical: int, *, world: int, k: int, rank: int
+) -> DatasetPartition:
+    return DatasetPartition(
+        seed=cfg.seed,
+        dataset=d,
+        shard_samples=tuple(s.samples for s in soup.datasets[d].shards),
+        num_streams=world * k,
+        stream=rank * k + logical,
+        window=cfg.shuffle_buffer,
+    )
+
+
+class _Cursor:
+    """One stream's progress through one dataset: position -> raw samples, window by window."""
+
+    def __init__(self, part: DatasetPartition, refs: list[ShardRef], reader: ShardReader, position: int):
+        self.part, self.refs, self.reader, self.position = part, refs, reader, position
+        self._win: Window | None = None
+        self._slots: list[RawSample | Missing] = []
+        self._slot_urls: list[str] = []
+        self.shard_faults: dict[str, str] = {}
+
+    def take(self) -> tuple[RawSample | Missing, str]:
+        w = self._win
+        if w is None or not w.first_position <= self.position < w.first_position + w.size:
+            self._slots, self._slot_urls = [], []  # free the old window before reading the next
+            w, _ = self.part.window_at(self.position)
+            for piece in w.pieces:
+                ref = self.refs[piece.shard]
+                items, error = self.reader.read(ref, piece.start, piece.stop)
+                if error is not None:
+                    _warn_once(ref.url, error)
+                self._slots.extend(items)
+                self._slot_urls.extend([ref.url] * len(items))
+            self._win = w
+        slot = int(w.order[self.position - w.first_position])
+        self.position += 1
+        return self._slots[slot], self._slot_urls[slot]
+
+
+class SoupStream(torch.utils.data.IterableDataset):
+    """The batches of one rank, as a torch IterableDataset (each DataLoader worker plays one logical stream).
+
+    ``positions[l][d]``: logical stream ``l``'s position on dataset ``d`` when the loader starts at
+    ``start_batch``. Yields batch dicts (the DESIGN.md contract) with an extra ``_stream`` entry
+    (logical stream, batch number, positions after the batch, fault counts) for :class:`FlowerLoader`.
+    """
+
+    def __init__(self, soup: SoupIndex, cfg: LoaderConfig, *, start_batch: int, positions: Sequence[Sequence[int]]):
+        super().__init__()
+        self.soup, self.cfg, self.start_batch = soup, cfg, start_batch
+        self.positions = [list(p) for p in positions]
+        self.faults: list[dict[str, int]] = [{} for _ in positions]
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        info = torch.utils.data.get_worker_info()
+        worker, num = (0, 1) if info is None else (info.id, info.num_workers)
+        k = self.cfg.streams_per_rank
+        assert num == k or (num == 1 and k == 1), (num, k)
+        logical, first = worker_batches(start_batch=self.start_batch, num_workers=k, worker=worker)
+        return self._batches(logical, first)
+
+    def _batches(self, logical: int, first: int) -> Iterator[dict[str, Any]]:
+        soup, cfg = self.soup, self.cfg
+        k = cfg.streams_per_rank
+        layout = _layout(soup, cfg)
+        cache = ShardCache(cfg.cache_dir, cfg.cache_limit_bytes) if cfg.cache_dir else None
+        cursors = []
+        for d, ds in enumerate(soup.datasets):
+            part = _partition(soup, cfg, d, logical, world=cfg.world_size, k=k, rank=cfg.rank)
+            reader = ShardReader(cache=cache, retries=cfg.retries, retry_delay=cfg.retry_delay)
+            cursors.append(_Cursor(part, _refs(soup, ds.name), reader, self.positions[logical][d]))
+        weights = [ds.weight for ds in soup.datasets]
+        space_index = [soup.action_space_index(ds.action_space) for ds in soup.datasets]
+        faults = dict(self.faults[logical])
+        b = first
+        while True:
+            arr = empty_batch(layout, cfg.batch_size)
+            for j, d in enumerate(
+                batch_choices(weights, seed=cfg.seed, rank=cfg.rank, batch=b, batch_size=cfg.batch_size)
+            ):
+                ds = soup.datasets[d]
+                rng = None
+                if cfg.train:
+                    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _TAG_AUGMENT, cfg.rank, b, j]))
+                self._fill(arr, j, int(d), cursors[d], faults, layout, rng, space_index[d], ds)
+            batch = finish_batch(arr)
+            batch["_stream"] = {
+                "logical": logical,
+                "batch": b,
+                "positions": [c.position for c in cursors],
+                "faults": dict(faults),
+            }
+            yield batch
+            b += k
+
+    def _fill(
+        self,
+        arr: dict[str, Any],
+        j: int,
+        d: int,
+        cursor: _Cursor,
+        faults: dict[str, int],
+        layout: Layout,
+        rng: np.random.Generator | None,
+        space_index: int,
+        ds: SoupDataset,
+    ) -> None:
+        failures = 0
+        while True:
+            raw, url = cursor.take()
+            try:
+                if isinstance(raw, Missing):
+                    raise SampleError(raw.reason, "")
+                sample = parse_sample(raw)
+                fill_row(
+                    arr,
+                    j,
+                    sample,
+                    layout=layout,
+                    dataset_index=d,
+                    dataset_name=ds.name,
+                    robot_type=ds.robot_type,
+                    action_space=ds.action_space,
+                    action_space_index=space_index,
+                    action_dim=ds.action_dim,
+                    proprio_dim=ds.proprio_dim,
+                    control_hz=float(ds.control_hz),
+                    rng=rng,
+                )
+                return
+            except SampleError as e:
+                faults[e.reason] = faults.get(e.reason, 0) + 1
+                if str(e):
+                    _warn_once(url, f"skipping bad sample in {url}: {e}")
+                failures += 1
+                # A whole pass over this stream's slice without one good sample: the dataset is unreadable.
+                if failures > cursor.part.length + cursor.part.window:
+                    raise RuntimeError(
+                        f"dataset {ds.name!r}: no readable sample in a full pass over {cursor.part.length} samples "
+                        f"(stream {cursor.part.stream}); last fault: {e.reason} {e}"
+                    ) from e
+
+
+class FlowerLoader:
+    """The endless batch iterator of one rank; ``state_dict`` after batch k resumes at batch k+1 exactly."""
+
+    def __init__(self, soup: SoupIndex, cfg: LoaderConfig):
+        self.soup, self.cfg = soup, cfg
+        k, nd = cfg.streams_per_rank, len(soup.datasets)
+        self._batches = 0
+        self._positions = [[0] * nd for _ in range(k)]
+        self._faults: list[dict[str, int]] = [{} for _ in range(k)]
+        self._base_faults: dict[str, int] = {}  # carried over an elastic resume
+        self._active: Any = None
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        self._active = None  # shuts an earlier iteration's workers down
+        stream = SoupStream(self.soup, self.cfg, start_batch=self._batches, positions=self._positions)
+        stream.faults = [dict(f) for f in self._faults]
+        if self.cfg.num_workers == 0:
+            it: Iterator[dict[str, Any]] = iter(stream)
+        else:
+            dl = torch.utils.data.DataLoader(
+                stream,
+                batch_size=None,
+                num_workers=self.cfg.num_workers,
+                prefetch_factor=self.cfg.prefetch_factor,
+                pin_memory=self.cfg.pin_memory,
+                worker_init_fn=_worker_init,
+            )
+            it = iter(dl)
+        self._active = it
+        return self._consume(it)
+
+    def _consume(self, it: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+        for batch in it:
+            if self._active is not it:
+                return  # a newer iteration took over
+            info = batch.pop("_stream")
+            assert info["batch"] == self._batches, (info["batch"], self._batches)  # round-robin order held
+            self._positions[info["logical"]] = list(info["positions"])
+            self._faults[info["logical"]] = dict(info["faults"])
+            self._batches += 1
+            yield batch
+
+    def stats(self) -> dict[str, Any]:
+        """Batches yielded and samples skipped by reason (all streams of this rank, since the run began)."""
+        skipped = dict(self._base_faults)
+        for f in self._faults:
+            for r, n in f.items():
+                skipped[r] = skipped.get(r, 0) + n
+        return {
+            "batches": self._batches,
+            "skipped": dict(sorted(skipped.items())),
+            "skipped_total": sum(skipped.values()),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-able resume state (no pickle)."""
+        c = self.cfg
+        return {
+            "format": STATE_FORMAT,
+            "version": STATE_VERSION,
+            "soup": self.soup.name,
+            "datasets": [d.name for d in self.soup.datasets],
+            "shard_samples": [[s.samples for s in d.shards] for d in self.soup.datasets],
+            "seed": c.seed,
+            "rank": c.rank,
+            "world_size": c.world_size,
+            "streams_per_rank": c.streams_per_rank,
+            "batch_size": c.batch_size,
+            "shuffle_buffer": c.shuffle_buffer,
+            "batches": self._batches,
+            "positions": [list(p) for p in self._positions],
+            "faults": [dict(f) for f in self._faults],
+            "base_faults": dict(self._base_faults),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Resume after the last batch the saved loader yielded; exact when rank, world size, workers,
+        batch size and shuffle buffer are unchanged, elastic (same epoch and fraction, logged) otherwise."""
+        if state.get("format") != STATE_FORMAT or state.get("version") != STATE_VERSION:
+            raise ValueError(
+                f"loader state: expected format {STATE_FORMAT!r} version {STATE_VERSION}, got "
+                f"{state.get('format')!r} {state.get('version')!r}"
+            )
+        names = [d.name for d in self.soup.datasets]
+        shard_samples = [[s.samples for s in d.shards] for d in self.soup.datasets]
+        if state["datasets"] != names or state["shard_samples"] != shard_samples:
+            raise ValueError(
+                f"loader state is for soup {state['soup']!r} with datasets {state['datasets']} and other "
+                f"shards; this loader reads soup {self.soup.name!r} with {names}"
+            )
+        if state["seed"] != self.cfg.seed:
+            raise ValueError(f"loader state has seed {state['seed']}, this loader seed {self.cfg.seed}")
+        c = self.cfg
+        same = all(
+            state[k] == v
+            for k, v in (
+                ("rank", c.rank),
+                ("world_size", c.world_size),
+                ("streams_per_rank", c.streams_per_rank),
+                ("batch_size", c.batch_size),
+                ("shuffle_buffer", c.shuffle_buffer),
+            )
+        )
+        self._active = None
+        self._batches = int(state["batches"])
+        if same:
+            self._positions = [[int(x) for x in p] for p in state["positions"]]
+            self._faults = [{str(r): int(n) for r, n in f.items()} for f in state["faults"]]
+            self._base_faults = {str(r): int(n) for r, n in state["base_faults"].items()}
+            return
+        log.warning(
+            "elastic resume (rank %s/%s, %s streams, batch %s -> rank %s/%s, %s streams, batch %s): continuing each "
+            "dataset at the same epoch and fraction; not exact (some samples of the current epoch repeat or are missed)",
+            state["rank"],
+            state["world_size"],
+            state["streams_per_rank"],
+            state["batch_size"],
+            c.rank,
+            c.world_size,
+            c.streams_per_rank,
+            c.batch_size,
+        )
+        old_cfg = replace(c, rank=state["rank"], world_size=state["world_size"], shuffle_buffer=state["shuffle_buffer"])
+        ok, k = state["streams_per_rank"], c.streams_per_rank
+        for d in range(len(names)):
+            old_len = [
+                _partition(self.soup, old_cfg, d, lo, world=state["world_size"], k=ok, rank=state["rank"]).length
+                for lo in range(ok)
+            ]
+            old_pos = [int(state["positions"][lo][d]) for lo in range(ok)]
+            for lo in range(k):
+                new_len = _partition(self.soup, c, d, lo, world=c.world_size, k=k, rank=c.rank).length
+                self._positions[lo][d] = elastic_position(old_pos, old_len, new_len)
+        base = {str(r): int(n) for r, n in state["base_faults"].items()}
+        for f in state["faults"]:
+            for r, n in f.items():
+                base[r] = base.get(r, 0) + int(n)
+        self._base_faults = base
+        self._faults = [{} for _ in range(k)]
+
+
+def _worker_init(_: int) -> None:
+    torch.set_num_threads(1)  # decoding is per process; torch ops on a batch are tiny
+
+
+def make_loader(
+    soup: str | SoupIndex,
+    *,
+    batch_size: int,
+    rank: int = 0,
+    world_size: int = 1,
+    num_workers: int = 0,
+    seed: int = 0,
+    train: bool = True,
+    shuffle_buffer: int = 1000,
+    views: Sequence[str] = ("primary",),
+    cache_dir: str | None = None,
+    cache_limit_bytes: int | None = None,
+    retries: int = 3,
+    retry_delay: float = 0.5,
+    prefetch_factor: int = 2,
+    pin_memory: bool = False,
+) -> FlowerLoader:
+    """The loader of one rank (see :class:`LoaderConfig` for the arguments); ``soup`` is a path, URL or index."""
+    index = load_soup(soup) if isinstance(soup, str) else soup
+    cfg = LoaderConfig(
+        batch_size=batch_size,
+        rank=rank,
+        world_size=world_size,
+        num_workers=num_workers,
+        seed=seed,
+        train=train,
+        shuffle_buffer=shuffle_buffer,
+        views=tuple(views),
+        cache_dir=cache_dir,
+        cache_limit_bytes=cache_limit_bytes,
+        retries=retries,
+        retry_delay=retry_delay,
+        prefetch_factor=prefetch_factor,
+        pin_memory=pin_memory,
+    )
+    return FlowerLoader(index, cfg)

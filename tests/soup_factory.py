@@ -1,0 +1,168 @@
+"""A factory of small soups for loader tests: real shards (shards.write_shard) and a real index (soup.write_soup).
+
+Every sample's values are known to the test: ``Soup.truth[dataset][key]`` holds the JPEG bytes,
+actions, valid mask, proprio and meta that went into the shard, so tests compare batches with
+values computed independently of the loader.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from flower_data.action_spaces import BUILTIN_SPACES
+from flower_data.shards import ShardSample, sample_key, shard_name, write_shard
+from flower_data.soup import SoupActionSpace, SoupDataset, SoupIndex, load_soup, write_soup
+from flower_data.stats import ArrayStats, DatasetStatistics
+
+
+@dataclass(frozen=True, kw_only=True)
+class Spec:
+    """One dataset of a test soup."""
+
+    name: str
+    """Dataset name."""
+    weight: float = 1.0
+    """Raw weight (normalised over the soup)."""
+    episodes: int = 4
+    """Episodes."""
+    steps: int = 10
+    """Steps per episode."""
+    shards: int = 2
+    """Number of shards the samples are spread over."""
+    action_space: str = "eef_delta"
+    """Built-in action space."""
+    robot_type: str = "TestBot"
+    """Robot type string."""
+    control_hz: float = 5.0
+    """Control rate."""
+    proprio_dim: int = 0
+    """0 = no proprio."""
+    views: tuple[str, ...] = ("primary",)
+    """Image views stored."""
+    mixed: bool = False
+    """Shuffle samples across episodes before sharding (as the build does); False = episode order."""
+
+
+@dataclass
+class Soup:
+    """A written soup and what is in it."""
+
+    path: Path
+    index: SoupIndex
+    truth: dict[str, dict[str, ShardSample]] = field(default_factory=dict)
+
+    def keys(self, dataset: str) -> set[str]:
+        return {f"{dataset}/{k}" for k in self.truth[dataset]}
+
+
+def _jpeg(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def _stats(dim: int, mask: list[bool]) -> ArrayStats:
+    return ArrayStats(
+        mean=(0.0,) * dim,
+        std=(1.0,) * dim,
+        min=(-1.0,) * dim,
+        max=(1.0,) * dim,
+        q01=(-1.0,) * dim,
+        q99=(1.0,) * dim,
+        mask=tuple(mask),
+    )
+
+
+def make_soup(
+    root: str | Path,
+    specs: list[Spec],
+    *,
+    chunk_length: int = 4,
+    image_size: tuple[int, int] = (32, 32),
+    seed: int = 0,
+    image_fn=None,  # type: ignore[no-untyped-def]
+) -> Soup:
+    """Write shards and soup.json under ``root``; ``image_fn(rng, h, w) -> uint8 [h, w, 3]`` draws images."""
+    root = Path(root)
+    rng = np.random.default_rng(seed)
+    h, w = image_size
+    used = sorted({s.action_space for s in specs}, key=list(BUILTIN_SPACES).index)
+    spaces = tuple(SoupActionSpace.from_space(BUILTIN_SPACES[n]) for n in used)
+    total_w = sum(s.weight for s in specs)
+    datasets = []
+    truth: dict[str, dict[str, ShardSample]] = {}
+    for spec in specs:
+        space = BUILTIN_SPACES[spec.action_space]
+        samples = []
+        for ep in range(spec.episodes):
+            for st in range(spec.steps):
+                img = image_fn(rng, h, w) if image_fn else rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+                valid = np.arange(chunk_length) < (spec.steps - st)
+                samples.append(
+                    ShardSample(
+                        key=sample_key(ep, st),
+                        images={v: _jpeg(img if v == "primary" else 255 - img) for v in spec.views},
+                        actions=rng.uniform(-1, 1, (chunk_length, space.dim)).astype(np.float32),
+                        actions_valid=valid,
+                        proprio=rng.uniform(-1, 1, spec.proprio_dim).astype(np.float32) if spec.proprio_dim else None,
+                        meta={
+                            "dataset": spec.name,
+                            "robot_type": spec.robot_type,
+                            "action_space": spec.action_space,
+                            "language": f"task {ep % 3} of {spec.name}",
+                            "episode": ep,
+                            "step": st,
+                            "episode_length": spec.steps,
+                            "control_hz": spec.control_hz,
+                        },
+                    )
+                )
+        if spec.mixed:
+            samples = [samples[i] for i in rng.permutation(len(samples))]
+        truth[spec.name] = {s.key: s for s in samples}
+        infos = []
+        for i, chunk in enumerate(np.array_split(np.arange(len(samples)), spec.shards)):
+            name = shard_name(spec.name, "train", i)
+            infos.append(write_shard(root / name, [samples[j] for j in chunk], name=name))
+        mask = space.norm_mask().tolist()
+        stats = DatasetStatistics(
+            action=_stats(space.dim, mask),
+            proprio=_stats(spec.proprio_dim, [True] * spec.proprio_dim) if spec.proprio_dim else None,
+            num_transitions=len(samples),
+            num_trajectories=spec.episodes,
+        )
+        datasets.append(
+            SoupDataset(
+                name=spec.name,
+                weight=spec.weight / total_w,
+                robot_type=spec.robot_type,
+                action_space=spec.action_space,
+                control_hz=spec.control_hz,
+                episodes=spec.episodes,
+                samples=len(samples),
+                shards=tuple(infos),
+                statistics=stats,
+                skipped={},
+                has_proprio=spec.proprio_dim > 0,
+                proprio_dim=spec.proprio_dim,
+                action_dim=space.dim,
+            )
+        )
+    # Shares must sum to 1 exactly enough for the index's check.
+    datasets[-1] = SoupDataset(**{**datasets[-1].__dict__, "weight": 1.0 - sum(d.weight for d in datasets[:-1])})
+    index = SoupIndex(
+        name="test_soup",
+        manifest_sha256="0" * 64,
+        chunk_length=chunk_length,
+        image_size=image_size,
+        padding_rule="test",
+        action_spaces=spaces,
+        datasets=tuple(datasets),
+    )
+    path = write_soup(root, index)
+    return Soup(path=path, index=load_soup(path), truth=truth)
