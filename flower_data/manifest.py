@@ -321,6 +321,13 @@ def load_manifest(
         seen.add(p["name"])
     total = sum(p["weight"] for p in parsed)
     datasets = tuple(DatasetEntry(share=p["weight"] / total, **p) for p in parsed)
+    from flower_data.standardize import TRANSFORMS, resolve_options
+
+    for d in datasets:
+        try:
+            resolve_options(d, TRANSFORMS[d.standardize] if d.standardize else None)
+        except ValueError as e:
+            raise ManifestError(f"{file}: field 'transform_options': {e}") from None
     return Manifest(
         name=name,
         path=file,

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from flower_data.standardize import TRANSFORMS
 
 from flower_data.action_spaces import BUILTIN_SPACES, ActionSpace, ActionSpaceRegistry
 from flower_data.manifest import ManifestError, check_sources, interpolate, load_manifest, main
 from flower_data.sources import READERS
+from flower_data.standardize import TRANSFORMS
 
 MANIFESTS = sorted(Path(__file__).resolve().parents[1].joinpath("manifests").glob("*.yaml"))
 
@@ -89,6 +89,10 @@ def test_frozen_records(tmp_path):
         ({"name": "t"}, ["'datasets'", "non-empty"]),
         (_doc(_entry(robot_type="")), ["dataset 'arm_a'", "'robot_type'"]),
         (_doc({k: v for k, v in _entry().items() if k != "language"}), ["dataset 'arm_a'", "'language'", "required"]),
+        (
+            _doc(_entry(standardize="kitchen", transform_options={"gripper_treshold": 0.5})),
+            ["dataset 'arm_a'", "transform_options", "gripper_treshold"],
+        ),
         (_doc(chunk_length=0), ["'chunk_length'"]),
         (_doc(image_size=[224]), ["'image_size'"]),
         (_doc(action_spaces={"arm7": {"dim": 7, "gripper": [9]}}), ["action_spaces", "arm7", "gripper index 9"]),
