@@ -1,0 +1,54 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flower_data.normalize import EPS, normalize, unnormalize
+
+Q01 = np.array([-1.0, 0.0, 2.0, 0.0, 5.0])
+Q99 = np.array([1.0, 10.0, 2.0, 1.0, 5.0])
+MASK = np.array([True, True, True, False, False])  # dim 2 constant, dims 3-4 grippers (4 constant too)
+
+
+def test_hand_computed_values() -> None:
+    x = np.array([[0.5, 2.5, 2.0, 1.0, 5.0], [-3.0, 20.0, 7.0, 0.0, 5.0]], dtype=np.float32)
+    y = normalize(x, Q01, Q99, MASK)
+    assert y.dtype == np.float32
+    expected = np.array(
+        [
+            [2 * 1.5 / (2 + EPS) - 1, 2 * 2.5 / (10 + EPS) - 1, 0.0, 1.0, 5.0],
+            [-1.0, 1.0, 0.0, 0.0, 5.0],  # clipped, constant -> 0, grippers untouched
+        ]
+    )
+    np.testing.assert_allclose(y, expected, rtol=1e-6)
+    assert y[0, 3] == 1.0 and y[1, 3] == 0.0 and (y[:, 4] == 5.0).all()
+
+
+def test_round_trip_inside_clip_range() -> None:
+    rng = np.random.default_rng(0)
+    q01 = rng.normal(size=6) - 2
+    q99 = q01 + rng.uniform(0.01, 5, 6)
+    mask = np.array([True] * 5 + [False])
+    x = rng.uniform(q01, q99, size=(50, 20, 6))
+    x[..., 5] = rng.random((50, 20)) < 0.5
+    y = normalize(x, q01, q99, mask)
+    assert y.dtype == np.float64 and (np.abs(y[..., :5]) <= 1).all()
+    np.testing.assert_allclose(unnormalize(y, q01, q99, mask), x, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(y[..., 5], x[..., 5])
+
+
+def test_clipped_values_come_back_at_the_bounds() -> None:
+    x = np.array([[-5.0, 50.0, 2.0, 1.0, 5.0]])
+    back = unnormalize(normalize(x, Q01, Q99, MASK), Q01, Q99, MASK)
+    np.testing.assert_allclose(back, [[-1.0, 10.0 + EPS, 2.0, 1.0, 5.0]])
+    # model outputs beyond [-1, 1] are clipped before inverting
+    np.testing.assert_allclose(
+        unnormalize(np.array([[3.0, -2.0, 0.7, 0.0, 1.0]]), Q01, Q99, MASK)[0, :3], [1 + EPS, 0.0, 2.0]
+    )
+
+
+def test_shape_errors() -> None:
+    with pytest.raises(ValueError, match=r"shape \[3\]"):
+        normalize(np.zeros((2, 3)), Q01, Q99, MASK)
+    with pytest.raises(ValueError, match="q99 < q01 at dim 1"):
+        normalize(np.zeros(2), [0.0, 1.0], [1.0, 0.0], [True, True])
