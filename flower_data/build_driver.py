@@ -1,0 +1,246 @@
+"""The driver of the soup build: the stages of ``flower_data.build`` in order, on any Executor.
+
+    plan ──► statistics pass ──► skip policy ──► shard assignment ──► write pass ──► outputs
+    (driver)  (tasks, merged in     (driver)        (driver)           (tasks)      (driver)
+               plan order)
+
+Outputs under ``options.output``: ``soup.json``, ``<dataset>/*.tar``,
+``<dataset>/dataset_statistics.json``, ``report.md``, ``plots/*.png`` and ``_build/`` (per-task
+statistics parts and completion records, which make a rerun resume). Shards, records and
+soup.json are pure functions of the inputs; report.md alone carries timings.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flower_data.build import (
+    STATE_DIR,
+    BuildContext,
+    BuildError,
+    BuildOptions,
+    BuildTask,
+    DatasetStats,
+    Executor,
+    WritePlan,
+    assign_shards,
+    check_skips,
+    in_order,
+    plan_tasks,
+    stats_task,
+    write_task,
+)
+from flower_data.chunking import PADDING_RULE
+from flower_data.manifest import Manifest
+from flower_data.shards import ShardInfo
+from flower_data.soup import SoupActionSpace, SoupDataset, SoupIndex, write_soup
+from flower_data.stats import DatasetStatistics
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatasetReport:
+    """What the report says about one dataset (timings included; never written into soup.json)."""
+
+    name: str
+    """Manifest name."""
+    tasks: int
+    """Tasks planned."""
+    planned_episodes: int
+    """Episodes the plan covered."""
+    skips: tuple[str, ...]
+    """Skip messages, in plan order."""
+    hist: np.ndarray
+    """int64 [D, bins]: normalised first action of every sample (bins ``build.HIST_EDGES``)."""
+    seconds: float
+    """Task time of both passes, summed over tasks."""
+    reused_shards: int
+    """Shards kept from an earlier run (resume)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildResult:
+    """What a build produced."""
+
+    index: SoupIndex
+    """The soup index as written."""
+    soup_path: Path
+    """``<output>/soup.json``."""
+    report_path: Path
+    """``<output>/report.md``."""
+    plots_dir: Path
+    """``<output>/plots``."""
+    datasets: tuple[DatasetReport, ...]
+    """Per-dataset report rows."""
+    seconds: float
+    """Wall time of the whole build."""
+
+
+def _timed(fn: Callable[[BuildContext, Any], dict[str, Any]]) -> Callable[[BuildContext, Any], dict[str, Any]]:
+    def run(ctx: BuildContext, item: Any) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        out = fn(ctx, item)
+        return {**out, "seconds": time.perf_counter() - t0}
+
+    run.__name__ = fn.__name__
+    return run
+
+
+def timed_stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
+    """``stats_task`` plus its wall time (the time is not part of the cached record)."""
+    return _timed(stats_task)(ctx, task)
+
+
+def timed_write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
+    """``write_task`` plus its wall time."""
+    return _timed(write_task)(ctx, plan)
+
+
+def remove_stale(output: Path, dataset: str, keep: set[str]) -> list[str]:
+    """Delete tars of ``dataset`` not in ``keep`` (an earlier build with other options) and temporary files
+    of killed writers. Runs after every task has finished, so no writer is still using them."""
+    removed: list[str] = []
+    folder = output / dataset
+    if not folder.is_dir():
+        return removed
+    for p in sorted(folder.iterdir()):
+        rel = f"{dataset}/{p.name}"
+        stale_tar = p.suffix == ".tar" and rel not in keep
+        if stale_tar or (p.name.startswith(".") and p.name.endswith(".tmp")):
+            p.unlink()
+            removed.append(rel)
+    return removed
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def run_build(
+    manifest: Manifest, options: BuildOptions, executor: Executor, *, log: Callable[[str], None] = print
+) -> BuildResult:
+    """Build the soup of ``manifest`` into ``options.output``; resumes from what is there."""
+    from flower_data.report import write_report
+
+    t_start = time.perf_counter()
+    out = Path(options.output)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = BuildContext(manifest=manifest, options=options)
+    names = [d.name for d in manifest.datasets]
+
+    tasks = plan_tasks(manifest, options.max_episodes_per_task)
+    by_ds: dict[str, list[BuildTask]] = {n: [] for n in names}
+    for t in tasks:
+        by_ds[t.dataset].append(t)
+    log(f"plan: {len(tasks)} tasks, {sum(t.part.num_episodes for t in tasks)} episodes in {len(names)} datasets")
+    for n in names:
+        eps = sum(t.part.num_episodes for t in by_ds[n])
+        log(f"  {n}: {len(by_ds[n])} tasks, {eps} episodes")
+        if eps == 0:
+            raise BuildError(f"dataset {n!r}: the source {manifest.dataset(n).source.path!r} has no episodes")
+
+    seconds = dict.fromkeys(names, 0.0)
+    merged = {n: DatasetStats(dataset=n) for n in names}
+    for i, part in in_order(executor.map(timed_stats_task, ctx, tasks, "statistics")):
+        t = tasks[i]
+        merged[t.dataset].add(t.ordinal, part)
+        seconds[t.dataset] += float(part.get("seconds", 0.0))
+    check_skips([merged[n] for n in names], strict=options.strict)
+
+    plans: list[WritePlan] = []
+    for n in names:
+        plans.extend(p for p in assign_shards(ctx, by_ds[n], merged[n]) if p.num_shards > 0)
+    records: dict[int, dict[str, Any]] = {}
+    for i, rec in executor.map(timed_write_task, ctx, plans, "write"):
+        records[i] = rec
+        seconds[plans[i].task.dataset] += float(rec.get("seconds", 0.0))
+
+    spaces = [SoupActionSpace.from_space(manifest.action_spaces[s]) for s in manifest.used_action_spaces()]
+    soup_datasets: list[SoupDataset] = []
+    reports: list[DatasetReport] = []
+    for n in names:
+        entry, ds = manifest.dataset(n), merged[n]
+        space = manifest.action_spaces[entry.action_space]
+        mine = [(p, records[i]) for i, p in enumerate(plans) if p.task.dataset == n]
+        shards = [ShardInfo.from_dict(s) for _, r in mine for s in r["shards"]]
+        samples = sum(s.samples for s in shards)
+        if samples != ds.samples:
+            raise RuntimeError(
+                f"dataset {n!r}: shards hold {samples} samples, the statistics pass counted {ds.samples}"
+            )
+        assert ds.action is not None
+        statistics = DatasetStatistics.from_running(
+            action=ds.action, action_mask=space.norm_mask(), proprio=ds.proprio, num_trajectories=ds.episodes
+        )
+        removed = remove_stale(out, n, {s.name for s in shards})
+        if removed:
+            log(f"  {n}: removed {len(removed)} stale file(s) from an earlier build")
+        _write_json(out / n / "dataset_statistics.json", statistics.to_openvla_dict(n))
+        soup_datasets.append(
+            SoupDataset(
+                name=n,
+                weight=entry.share,
+                robot_type=entry.robot_type,
+                action_space=entry.action_space,
+                control_hz=float(entry.control_hz),
+                episodes=ds.episodes,
+                samples=samples,
+                shards=tuple(shards),
+                statistics=statistics,
+                skipped=ds.skip_counts(),
+                has_proprio=ds.proprio is not None,
+                proprio_dim=0 if ds.proprio is None else ds.proprio.dim,
+                action_dim=space.dim,
+            )
+        )
+        hist = np.zeros((space.dim, 40), dtype=np.int64)
+        for _, r in mine:
+            hist += np.asarray(r["hist"], dtype=np.int64)
+        reports.append(
+            DatasetReport(
+                name=n,
+                tasks=len(by_ds[n]),
+                planned_episodes=sum(t.part.num_episodes for t in by_ds[n]),
+                skips=tuple(s.message() for s in ds.skips),
+                hist=hist,
+                seconds=seconds[n],
+                reused_shards=sum(len(r["shards"]) for _, r in mine if r.get("reused")),
+            )
+        )
+        size = sum(s.bytes for s in shards)
+        log(
+            f"{n}: {ds.episodes} episodes, {samples} samples, {len(shards)} shards, {size / 1e6:.1f} MB, "
+            f"skipped {sum(ds.skip_counts().values())} {ds.skip_counts() or ''}".rstrip()
+        )
+
+    index = SoupIndex(
+        name=manifest.name,
+        manifest_sha256=manifest.sha256,
+        chunk_length=manifest.chunk_length,
+        image_size=(int(manifest.image_size[0]), int(manifest.image_size[1])),
+        padding_rule=PADDING_RULE,
+        action_spaces=tuple(spaces),
+        datasets=tuple(soup_datasets),
+    )
+    soup_path = write_soup(out / "soup.json", index)
+    elapsed = time.perf_counter() - t_start
+    report_path, plots_dir = write_report(out, index, reports, options=options, seconds=elapsed)
+    assert (out / STATE_DIR).is_dir()
+    return BuildResult(
+        index=index,
+        soup_path=soup_path,
+        report_path=report_path,
+        plots_dir=plots_dir,
+        datasets=tuple(reports),
+        seconds=elapsed,
+    )

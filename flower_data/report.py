@@ -1,0 +1,194 @@
+"""The build report: ``report.md`` and ``plots/`` beside the soup, for a person to check the data at a glance.
+
+    report.md                     per dataset: episodes, samples, shards, bytes, skipped (reasons),
+                                  task time; action statistics per dimension; the skip messages
+    plots/actions_<dataset>.png   histogram per action dimension of the normalised first action of
+                                  every sample (gripper dims show their 0/1 values)
+    plots/contact_sheet.png       a few samples per dataset, read back from its first shard: the
+                                  stored (resized, JPEG) primary image and the instruction
+
+Timings live here and only here (soup.json and the shards must be byte-identical across builds).
+"""
+
+from __future__ import annotations
+
+import os
+import textwrap
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from flower_data.build import HIST_EDGES
+from flower_data.shards import read_shard
+from flower_data.soup import SoupIndex
+
+if TYPE_CHECKING:
+    from flower_data.build import BuildOptions
+    from flower_data.build_driver import DatasetReport
+
+#: Samples per dataset on the contact sheet.
+SHEET_SAMPLES = 4
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.2f}"
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}"
+
+
+def render_markdown(
+    index: SoupIndex, reports: Sequence[DatasetReport], *, options: BuildOptions, seconds: float, plots: Sequence[str]
+) -> str:
+    """The text of report.md."""
+    total_samples = sum(d.samples for d in index.datasets)
+    total_bytes = sum(s.bytes for d in index.datasets for s in d.shards)
+    lines = [
+        f"# Soup build report: {index.name}",
+        "",
+        f"- manifest sha256: `{index.manifest_sha256}`",
+        f"- chunk length {index.chunk_length}, image size {index.image_size[0]}x{index.image_size[1]}, "
+        f"JPEG quality {options.jpeg_quality}, shard size {options.shard_size}, seed {options.seed}, "
+        f"max episodes per task {options.max_episodes_per_task}",
+        f"- action spaces (model head order): {', '.join(f'{s.name} ({s.dim})' for s in index.action_spaces)}",
+        f"- padding rule: {index.padding_rule}",
+        f"- total: {len(index.datasets)} datasets, {total_samples} samples, "
+        f"{sum(len(d.shards) for d in index.datasets)} shards, {_mb(total_bytes)} MB; wall time {seconds:.1f} s",
+        "",
+        "## Datasets",
+        "",
+        "| dataset | share | action space | episodes | samples | shards | MB | skipped | task time (s) | reused shards |",
+        "| --- | ---: | --- | ---: | ---: | ---: | ---: | --- | ---: | ---: |",
+    ]
+    by_name = {r.name: r for r in reports}
+    for d in index.datasets:
+        r = by_name[d.name]
+        skipped = ", ".join(f"{k}: {v}" for k, v in d.skipped.items()) or "none"
+        lines.append(
+            f"| {d.name} | {d.weight:.4f} | {d.action_space} | {d.episodes} | {d.samples} | {len(d.shards)} | "
+            f"{_mb(sum(s.bytes for s in d.shards))} | {skipped} | {r.seconds:.1f} | {r.reused_shards} |"
+        )
+    lines += ["", "## Action statistics (after standardisation, raw units)", ""]
+    for d in index.datasets:
+        space = index.action_space(d.action_space)
+        a = d.statistics.action
+        lines += [
+            f"### {d.name}",
+            "",
+            "| dim | normalised | min | q01 | mean | std | q99 | max |",
+            "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        ]
+        for i, name in enumerate(space.dim_names):
+            lines.append(
+                f"| {name} | {'yes' if a.mask[i] else 'no (gripper)'} | {_fmt(a.min[i])} | {_fmt(a.q01[i])} | "
+                f"{_fmt(a.mean[i])} | {_fmt(a.std[i])} | {_fmt(a.q99[i])} | {_fmt(a.max[i])} |"
+            )
+        const = [space.dim_names[i] for i in range(space.dim) if a.mask[i] and a.q01[i] == a.q99[i]]
+        if const:
+            lines.append(f"\nConstant dims (q01 == q99, stored as 0): {', '.join(const)}")
+        lines.append("")
+    messages = [m for r in reports for m in r.skips]
+    lines += ["## Skipped episodes", ""]
+    if not messages:
+        lines.append("None.")
+    lines += [f"- {m}" for m in messages[:200]]
+    if len(messages) > 200:
+        lines.append(f"- ... and {len(messages) - 200} more")
+    lines += ["", "## Plots", ""]
+    lines += [f"![{Path(p).stem}](plots/{p})" for p in plots]
+    return "\n".join(lines) + "\n"
+
+
+def plot_action_hist(path: Path, dataset: str, hist: np.ndarray, dim_names: Sequence[str]) -> None:
+    """One bar chart per action dimension of counts over ``HIST_EDGES``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = hist.shape[0]
+    cols = min(4, d)
+    rows = (d + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    centers = (HIST_EDGES[:-1] + HIST_EDGES[1:]) / 2
+    width = HIST_EDGES[1] - HIST_EDGES[0]
+    for i in range(rows * cols):
+        ax = axes[i // cols][i % cols]
+        if i >= d:
+            ax.axis("off")
+            continue
+        ax.bar(centers, hist[i], width=width, color="tab:blue")
+        ax.set_title(dim_names[i] if i < len(dim_names) else f"a{i}", fontsize=9)
+        ax.set_xlim(-1.05, 1.05)
+        ax.tick_params(labelsize=7)
+    fig.suptitle(f"{dataset}: normalised actions (first step of each chunk)", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def plot_contact_sheet(path: Path, index: SoupIndex, root: Path, per_dataset: int = SHEET_SAMPLES) -> None:
+    """Images and instructions of the first samples of each dataset's first shard."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    rows = [d for d in index.datasets if d.shards]
+    fig, axes = plt.subplots(
+        max(1, len(rows)), per_dataset, figsize=(2.6 * per_dataset, 2.9 * max(1, len(rows))), squeeze=False
+    )
+    for r, d in enumerate(rows):
+        samples = []
+        for s in read_shard(root / d.shards[0].name):
+            samples.append(s)
+            if len(samples) == per_dataset:
+                break
+        for c in range(per_dataset):
+            ax = axes[r][c]
+            ax.axis("off")
+            if c >= len(samples):
+                continue
+            s = samples[c]
+            view = "primary" if "primary" in s.images else sorted(s.images)[0]
+            ax.imshow(np.asarray(Image.open(io.BytesIO(s.images[view])).convert("RGB")))
+            text = textwrap.fill(str(s.meta["language"]) or "(no instruction)", 32)
+            ax.set_title(f"{d.name} {s.key}\n{text}", fontsize=6)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _save(fig: object, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.stem}.{os.getpid()}.tmp.png"
+    fig.savefig(tmp, dpi=90)  # type: ignore[attr-defined]
+    os.replace(tmp, path)
+
+
+def write_report(
+    output: Path, index: SoupIndex, reports: Sequence[DatasetReport], *, options: BuildOptions, seconds: float
+) -> tuple[Path, Path]:
+    """Write plots/ and report.md under ``output``; returns their paths."""
+    plots = output / "plots"
+    names: list[str] = []
+    by_name = {r.name: r for r in reports}
+    for d in index.datasets:
+        space = index.action_space(d.action_space)
+        name = f"actions_{d.name}.png"
+        plot_action_hist(plots / name, d.name, by_name[d.name].hist, space.dim_names)
+        names.append(name)
+    plot_contact_sheet(plots / "contact_sheet.png", index, output)
+    names.append("contact_sheet.png")
+    text = render_markdown(index, reports, options=options, seconds=seconds, plots=names)
+    report = output / "report.md"
+    tmp = output / f".report.md.{os.getpid()}.tmp"
+    tmp.write_text(text)
+    os.replace(tmp, report)
+    return report, plots

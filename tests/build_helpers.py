@@ -1,0 +1,196 @@
+"""Helpers of the build tests: an in-memory source, a tiny manifest, and independent numpy references.
+
+``FakeSource`` is registered as format ``fake`` (monkeypatched into READERS, so only in-process
+executors see it); its episodes live in ``FAKE_DATA[path]``. The references below re-implement the
+documented math (DATASETS.md "End of an episode", normalisation) without calling flower_data.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from flower_data.episode import RawEpisode, ReadSlice, Skip
+
+FAKE_DATA: dict[str, list[RawEpisode]] = {}
+
+
+class FakeSource:
+    """A Source over ``FAKE_DATA[path]``; plans slices of at most n episodes."""
+
+    def __init__(self, dataset: str, path: str, split: str, options: Any) -> None:
+        self.dataset, self.path, self.split = dataset, path, split
+        self.episodes = FAKE_DATA[path]
+
+    def step_keys(self) -> set[str]:
+        return set(self.episodes[0].steps)
+
+    def num_episodes(self) -> int:
+        return len(self.episodes)
+
+    def plan(self, max_episodes: int) -> list[ReadSlice]:
+        n = len(self.episodes)
+        return [
+            ReadSlice(
+                dataset=self.dataset,
+                format="fake",
+                path=self.path,
+                split=self.split,
+                start=s,
+                stop=min(n, s + max_episodes),
+            )
+            for s in range(0, n, max_episodes)
+        ]
+
+    def read(self, part: ReadSlice, *, images: bool = True, errors: str = "raise") -> Iterator[RawEpisode | Skip]:
+        yield from self.episodes[part.start : part.stop]
+
+
+def jpeg(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def frame(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A smooth random RGB image (compresses small, survives JPEG)."""
+    yy, xx = np.mgrid[0:h, 0:w]
+    c = rng.uniform(0, 1, size=(3, 3))
+    img = np.stack([c[k, 0] * 255 * xx / w + c[k, 1] * 255 * yy / h + c[k, 2] * 40 for k in range(3)], axis=-1)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def make_episode(
+    rng: np.random.Generator,
+    dataset: str,
+    index: int,
+    length: int,
+    *,
+    dim: int,
+    gripper: int,
+    encoded: bool,
+    proprio_dim: int | None,
+    bad: str | None = None,
+) -> RawEpisode:
+    """An episode for the plain mapping: image, action, state (optional), language_instruction."""
+    a = rng.normal(0, 1, size=(length, dim)).astype(np.float32)
+    a[:, 1] = 0.25  # a constant dim: must map to 0
+    a[:, gripper] = (rng.uniform(size=length) > 0.5).astype(np.float32)
+    frames = [frame(rng, 24, 32) for _ in range(length)]
+    steps: dict[str, Any] = {
+        "image": [jpeg(f) for f in frames] if encoded else np.stack(frames),
+        "action": a,
+        "language_instruction": np.array([f"task {index % 3} of {dataset}".encode()] * length, dtype=object),
+    }
+    if proprio_dim:
+        steps["state"] = rng.uniform(-2, 2, size=(length, proprio_dim)).astype(np.float32)
+    if bad == "nan_action":
+        a[length // 2, 0] = np.nan
+    elif bad == "missing_key":
+        del steps["action"]
+    elif bad == "undecodable_image":
+        steps["image"][length - 1] = steps["image"][length - 1][: len(steps["image"][length - 1]) // 3]
+    elif bad == "too_short":
+        steps = {k: v[:1] for k, v in steps.items()}
+    return RawEpisode(dataset=dataset, index=index, episode_id=f"{dataset} #{index}", steps=steps)
+
+
+MANIFEST = """\
+name: fake_soup
+chunk_length: {H}
+image_size: [16, 20]
+seed: 3
+datasets:
+  - name: arm_a
+    weight: 3
+    source: {{format: fake, path: "{pa}"}}
+    robot_type: Arm A
+    action_space: eef_delta
+    control_hz: 5
+    images: {{primary: image}}
+    proprio: state
+    language: language_instruction
+  - name: arm_b
+    weight: 1
+    source: {{format: fake, path: "{pb}"}}
+    robot_type: Arm B
+    action_space: joint_pos
+    control_hz: 10
+    images: {{primary: image}}
+    language: language_instruction
+"""
+
+
+def fake_soup(tmp: Path, *, bad: dict[int, str] | None = None, all_bad_b: bool = False, H: int = 5) -> Path:
+    """Write the manifest of two fake datasets (arm_a: 14 episodes, encoded JPEG, proprio; arm_b: 6
+    episodes, pixel arrays, absolute actions) and fill FAKE_DATA. ``bad`` maps arm_a episode -> case."""
+    rng = np.random.default_rng(0)
+    pa, pb = str(tmp / "src_a"), str(tmp / "src_b")
+    lengths_a = [int(x) for x in rng.integers(2, 12, size=14)]
+    FAKE_DATA[pa] = [
+        make_episode(rng, "arm_a", i, n, dim=7, gripper=6, encoded=True, proprio_dim=4, bad=(bad or {}).get(i))
+        for i, n in enumerate(lengths_a)
+    ]
+    FAKE_DATA[pb] = [
+        make_episode(
+            rng,
+            "arm_b",
+            i,
+            3 + i,
+            dim=8,
+            gripper=7,
+            encoded=False,
+            proprio_dim=None,
+            bad="nan_action" if all_bad_b else None,
+        )
+        for i in range(6)
+    ]
+    path = tmp / "fake.yaml"
+    path.write_text(MANIFEST.format(pa=pa, pb=pb, H=H))
+    return path
+
+
+# ---------------------------------------------------------------- independent references
+
+
+def ref_chunks(a: np.ndarray, H: int, repeat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """[T, H, D] chunks a[t..t+H-1]; past the end: the last value on repeat dims, 0 elsewhere."""
+    T, D = a.shape
+    out = np.zeros((T, H, D))
+    valid = np.zeros((T, H), dtype=bool)
+    for t in range(T):
+        for h in range(H):
+            if t + h < T:
+                out[t, h] = a[t + h]
+                valid[t, h] = True
+            else:
+                out[t, h] = np.where(repeat, a[T - 1], 0.0)
+    return out, valid
+
+
+def ref_normalize(x: np.ndarray, q01: np.ndarray, q99: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    y = np.array(x, dtype=np.float64)
+    for d in range(x.shape[-1]):
+        if not mask[d]:
+            continue
+        if q01[d] == q99[d]:
+            y[..., d] = 0.0
+        else:
+            y[..., d] = np.clip(2 * (x[..., d] - q01[d]) / (q99[d] - q01[d] + 1e-8) - 1, -1, 1)
+    return y
+
+
+def tree_digest(root: Path, *, exclude: tuple[str, ...] = ("report.md", "plots")) -> dict[str, str]:
+    """relative path -> sha256 of every file under ``root`` except the report (which has timings)."""
+    out: dict[str, str] = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_file() and rel.split("/")[0] not in exclude:
+            out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
