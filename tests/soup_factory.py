@@ -55,6 +55,8 @@ class Soup:
     path: Path
     index: SoupIndex
     truth: dict[str, dict[str, ShardSample]] = field(default_factory=dict)
+    shard_keys: dict[str, list[list[str]]] = field(default_factory=dict)
+    """Per dataset, per shard (index order): sample keys in file order."""
 
     def keys(self, dataset: str) -> set[str]:
         return {f"{dataset}/{k}" for k in self.truth[dataset]}
@@ -96,6 +98,7 @@ def make_soup(
     total_w = sum(s.weight for s in specs)
     datasets = []
     truth: dict[str, dict[str, ShardSample]] = {}
+    shard_keys: dict[str, list[list[str]]] = {}
     for spec in specs:
         space = BUILTIN_SPACES[spec.action_space]
         samples = []
@@ -126,7 +129,9 @@ def make_soup(
             samples = [samples[i] for i in rng.permutation(len(samples))]
         truth[spec.name] = {s.key: s for s in samples}
         infos = []
+        shard_keys[spec.name] = []
         for i, chunk in enumerate(np.array_split(np.arange(len(samples)), spec.shards)):
+            shard_keys[spec.name].append([samples[j].key for j in chunk])
             name = shard_name(spec.name, "train", i)
             infos.append(write_shard(root / name, [samples[j] for j in chunk], name=name))
         mask = space.norm_mask().tolist()
@@ -165,4 +170,51 @@ def make_soup(
         datasets=tuple(datasets),
     )
     path = write_soup(root, index)
-    return Soup(path=path, index=load_soup(path), truth=truth)
+    return Soup(path=path, index=load_soup(path), truth=truth, shard_keys=shard_keys)
+
+
+def stream_keys(soup: Soup, part, positions) -> list[str]:  # type: ignore[no-untyped-def]
+    """Independent of the reader: the ``dataset/key`` at each stream position of a DatasetPartition."""
+    name = soup.index.datasets[part.dataset].name
+    out = []
+    for q in positions:
+        w, off = part.window_at(q)
+        slot = int(w.order[off])
+        for piece in w.pieces:
+            n = piece.stop - piece.start
+            if slot < n:
+                out.append(f"{name}/{soup.shard_keys[name][piece.shard][piece.start + slot]}")
+                break
+            slot -= n
+    return out
+
+
+def rewrite_member(shard: str | Path, key: str, member: str, data: bytes | None) -> None:
+    """Replace (or with None drop) one member of a shard in place, keeping the others (for fault tests)."""
+    import tarfile
+
+    shard = Path(shard)
+    buf = io.BytesIO()
+    with tarfile.open(shard, "r:") as src, tarfile.open(fileobj=buf, mode="w:", format=tarfile.USTAR_FORMAT) as dst:
+        for info in src:
+            f = src.extractfile(info)
+            assert f is not None
+            payload = f.read()
+            if info.name == f"{key}.{member}":
+                if data is None:
+                    continue
+                payload = data
+                info.size = len(data)
+            dst.addfile(info, io.BytesIO(payload))
+    shard.write_bytes(buf.getvalue())
+
+
+def sample_offset(shard: str | Path, key: str) -> int:
+    """Byte offset of the first tar header of sample ``key`` (to truncate a shard right there)."""
+    import tarfile
+
+    with tarfile.open(shard, "r:") as tf:
+        for info in tf:
+            if info.name.startswith(key + "."):
+                return info.offset
+    raise KeyError(key)

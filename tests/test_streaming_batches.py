@@ -1,0 +1,139 @@
+"""The batch contract, augmentation, determinism and shuffle quality, against the factory's known samples."""
+
+from __future__ import annotations
+
+import io
+import itertools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from soup_factory import Soup, Spec, make_soup
+
+from flower_data.streaming import make_loader
+from flower_data.streaming.decode import AugmentParams, augment, sample_augment
+
+
+@pytest.fixture(scope="module")
+def soup(tmp_path_factory: pytest.TempPathFactory) -> Soup:
+    root = tmp_path_factory.mktemp("soup")
+    return make_soup(
+        root,
+        [
+            Spec(name="arm", weight=3, robot_type="WidowX", control_hz=5, proprio_dim=5, views=("primary", "wrist")),
+            Spec(name="franka", weight=1, robot_type="Franka", action_space="joint_pos", control_hz=15, shards=3),
+        ],
+    )
+
+
+def _decode(jpeg: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB")).transpose(2, 0, 1)
+
+
+def test_batch_contract_values(soup: Soup) -> None:
+    loader = make_loader(str(soup.path), batch_size=16, train=False, views=("primary", "wrist"), shuffle_buffer=8)
+    spaces = [s.name for s in soup.index.action_spaces]
+    hz = {"arm": 5.0, "franka": 15.0}
+    robot = {"arm": "WidowX", "franka": "Franka"}
+    dmax = max(s.dim for s in soup.index.action_spaces)
+    for batch in itertools.islice(loader, 3):
+        assert set(batch) >= {
+            "images",
+            "language",
+            "prompt",
+            "actions",
+            "action_dim_mask",
+            "actions_valid",
+            "action_space",
+            "dataset",
+            "control_hz",
+            "proprio",
+            "proprio_mask",
+            "key",
+        }
+        assert batch["images"]["primary"].dtype == torch.uint8 and batch["actions"].shape == (16, 4, dmax)
+        for j, key in enumerate(batch["key"]):
+            name, k = key.split("/")
+            s = soup.truth[name][k]
+            d = s.actions.shape[1]
+            np.testing.assert_array_equal(batch["images"]["primary"][j].numpy(), _decode(s.images["primary"]))
+            if "wrist" in s.images:
+                np.testing.assert_array_equal(batch["images"]["wrist"][j].numpy(), _decode(s.images["wrist"]))
+                assert batch["image_mask"]["wrist"][j]
+            else:
+                assert not batch["image_mask"]["wrist"][j] and batch["images"]["wrist"][j].sum() == 0
+            np.testing.assert_array_equal(batch["actions"][j, :, :d].numpy(), s.actions)
+            assert batch["actions"][j, :, d:].abs().sum() == 0
+            assert batch["action_dim_mask"][j].tolist() == [i < d for i in range(dmax)]
+            np.testing.assert_array_equal(batch["actions_valid"][j].numpy(), s.actions_valid)
+            assert batch["dataset"][j] == [ds.name for ds in soup.index.datasets].index(name)
+            assert batch["action_space"][j] == spaces.index(s.meta["action_space"])
+            assert batch["control_hz"][j] == hz[name]
+            assert batch["language"][j] == s.meta["language"]
+            assert (
+                batch["prompt"][j]
+                == f"Agent Type: {robot[name]}, Action Space: {s.meta['action_space']}, Task: {s.meta['language']}"
+            )
+            if s.proprio is not None:
+                np.testing.assert_array_equal(batch["proprio"][j, :5].numpy(), s.proprio)
+                assert batch["proprio_mask"][j].all()
+            else:
+                assert not batch["proprio_mask"][j].any() and batch["proprio"][j].abs().sum() == 0
+
+
+def test_augmentation_on_for_training_off_for_eval(soup: Soup) -> None:
+    ev = next(iter(make_loader(str(soup.path), batch_size=8, train=False, seed=4)))
+    tr = next(iter(make_loader(str(soup.path), batch_size=8, train=True, seed=4)))
+    assert ev["key"] == tr["key"]  # augmentation changes pixels, never which samples
+    np.testing.assert_array_equal(ev["actions"].numpy(), tr["actions"].numpy())
+    diff = (ev["images"]["primary"].int() - tr["images"]["primary"].int()).abs().float().mean(dim=(1, 2, 3))
+    assert (diff > 0).all()
+
+
+def test_augment_parameter_ranges_and_effects() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        p = sample_augment(rng, 224, 224)
+        x0, y0, x1, y1 = p.box
+        area, ratio = (x1 - x0) * (y1 - y0) / 224**2, (x1 - x0) / (y1 - y0)
+        assert 0.79 <= area <= 1.0 and 0.89 <= ratio <= 1.11 and 0 <= x0 < x1 <= 224 and 0 <= y0 < y1 <= 224
+        assert 0.9 <= p.brightness <= 1.1 and 0.9 <= p.contrast <= 1.1 and 0.9 <= p.saturation <= 1.1
+        assert -0.05 <= p.hue <= 0.05 and sorted(p.order) == [0, 1, 2, 3]
+    img = Image.fromarray(np.random.default_rng(1).integers(0, 256, (32, 32, 3), dtype=np.uint8))
+    ident = AugmentParams(box=(0, 0, 32, 32), brightness=1.0, contrast=1.0, saturation=1.0, hue=0.0, order=(0, 1, 2, 3))
+    np.testing.assert_array_equal(np.asarray(augment(img, ident)), np.asarray(img))
+    grey = Image.fromarray(np.full((8, 8, 3), 100, np.uint8))
+    bright = AugmentParams(box=(0, 0, 8, 8), brightness=1.1, contrast=1.0, saturation=1.0, hue=0.0, order=(0, 1, 2, 3))
+    assert np.asarray(augment(grey, bright)).max() == 110
+    red = Image.fromarray(np.tile(np.array([200, 0, 0], np.uint8), (8, 8, 1)))
+    hued = AugmentParams(box=(0, 0, 8, 8), brightness=1.0, contrast=1.0, saturation=1.0, hue=0.05, order=(3, 0, 1, 2))
+    h = np.asarray(augment(red, hued).convert("HSV"))[..., 0]
+    assert abs(int(h.mean()) - 13) <= 1  # 0.05 turns of PIL's 256-step hue circle
+
+
+def test_same_seed_same_batches_other_seed_other_batches(soup: Soup) -> None:
+    def take(seed: int, train: bool) -> list[dict]:
+        return list(itertools.islice(make_loader(str(soup.path), batch_size=8, seed=seed, train=train), 3))
+
+    a, b, c = take(1, True), take(1, True), take(2, True)
+    for x, y in zip(a, b, strict=True):
+        assert x["key"] == y["key"]
+        assert torch.equal(x["images"]["primary"], y["images"]["primary"]) and torch.equal(x["actions"], y["actions"])
+    assert [x["key"] for x in a] != [x["key"] for x in c]
+
+
+def quality(path: Path, window: int, batches: int = 4) -> float:
+    """Mean number of distinct episodes per batch of 256 from one dataset."""
+    loader = make_loader(str(path), batch_size=256, train=False, shuffle_buffer=window)
+    counts = [len({k.split("/")[1][:9] for k in b["key"]}) for b in itertools.islice(loader, batches)]
+    return float(np.mean(counts))
+
+
+def test_shuffle_window_quality(tmp_path: Path) -> None:
+    """Episode-ordered shards (the worst case): the window lifts distinct episodes per batch of 256."""
+    s = make_soup(tmp_path, [Spec(name="one", episodes=64, steps=32, shards=4)], image_size=(8, 8))
+    flat, shuffled = quality(s.path, 1), quality(s.path, 1024)
+    assert flat <= 10  # 256 consecutive samples span 8-9 episodes of 32 steps
+    assert shuffled >= 28  # a 1024 window spans 32 episodes; 256 draws from it hit nearly all
