@@ -185,3 +185,12 @@ def test_statistics_layouts() -> None:
     with pytest.raises(ValueError):
         ArrayStats(mean=(0.0,), std=(), min=(0.0,), max=(0.0,), q01=(0.0,), q99=(0.0,), mask=(True,))
     assert replace(make_index(), location="x") == make_index()  # location does not take part in equality
+
+
+def test_action_spaces_from_the_registry() -> None:
+    from flower_data.action_spaces import BUILTIN_SPACES
+
+    for space in BUILTIN_SPACES.values():
+        s = SoupActionSpace.from_space(space)
+        assert s.to_dict() == space.to_dict()
+        assert s.norm_mask() == space.norm_mask().tolist()
