@@ -1,0 +1,127 @@
+"""Training configuration: presets hold the paper's table, `--set` coerces types and names bad keys."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from flower_train.train_config import (
+    ConfigError,
+    OptimizerConfig,
+    ScheduleConfig,
+    apply_overrides,
+    config_diff,
+    leaf_keys,
+    to_dict,
+    train_preset,
+)
+
+
+def test_flower_preset_is_the_paper_table() -> None:
+    cfg = train_preset("flower")
+    f, v = cfg.optim.flow, cfg.optim.vlm
+    assert (f.lr, f.weight_decay, f.schedule.phases, f.schedule.total_steps) == (1e-4, 0.1, (0.01, 0.39, 0.6), 600_000)
+    assert f.lr * f.schedule.init_scale == pytest.approx(1e-5) and f.lr * f.schedule.final_scale == pytest.approx(1e-5)
+    assert (v.lr, v.weight_decay, v.schedule.phases, v.schedule.total_steps) == (1e-5, 0.001, (0.1, 0.3, 0.6), 600_000)
+    assert v.lr * v.schedule.init_scale == pytest.approx(1e-7) and v.lr * v.schedule.final_scale == pytest.approx(1e-6)
+    assert (cfg.run.batch_size, cfg.optim.grad_accum, cfg.optim.ema_decay) == (256, 4, None)
+    assert cfg.model.flow_layers == 18 and cfg.model.flow_dim == 1024
+
+
+def test_debug_preset_is_small_and_follows_max_steps() -> None:
+    cfg = train_preset("debug")
+    assert cfg.model.flow_dim == 64 and cfg.model.vlm_weights is None
+    assert cfg.optim.flow.schedule.total_steps is None and cfg.optim.vlm.schedule.total_steps is None
+    with pytest.raises(ConfigError, match="unknown preset 'nope'"):
+        train_preset("nope")
+
+
+def test_overrides_coerce_to_field_types() -> None:
+    cfg = apply_overrides(
+        train_preset("debug"),
+        [
+            "optim.flow.lr=3e-4",
+            "optim.flow.betas=0.8, 0.999",
+            "optim.vlm.grad_clip=none",
+            "optim.vlm.schedule.kind=inverse_sqrt",
+            "optim.flow.schedule.total_steps=600_000",
+            "optim.flow.schedule.phases=[0.1,0.2,0.7]",
+            "optim.ema_decay=0.999",
+            "run.max_steps=1e3",
+            "run.tensorboard=false",
+            "run.cache_dir=/tmp/x",
+            "model.flow_dim=128",
+            "model.image_views=primary,wrist",
+        ],
+    )
+    assert cfg.optim.flow.lr == 3e-4 and cfg.optim.flow.betas == (0.8, 0.999)
+    assert cfg.optim.vlm.grad_clip is None and cfg.optim.vlm.schedule.kind == "inverse_sqrt"
+    assert cfg.optim.flow.schedule.total_steps == 600_000 and cfg.optim.flow.schedule.phases == (0.1, 0.2, 0.7)
+    assert cfg.optim.ema_decay == 0.999
+    assert cfg.run.max_steps == 1000 and cfg.run.tensorboard is False and cfg.run.cache_dir == "/tmp/x"
+    assert cfg.model.flow_dim == 128 and cfg.model.image_views == ("primary", "wrist")
+    # Untouched fields keep the preset's values.
+    assert cfg.optim.vlm.lr == train_preset("debug").optim.vlm.lr
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("optim.flow.lrr=1", r"unknown config key 'optim.flow.lrr'.*did you mean 'lr'"),
+        ("optimm.flow.lr=1", r"unknown config key 'optimm.flow.lr'.*fields: model, optim, run"),
+        ("optim.flow=1", r"'optim.flow' is a section; set one of its fields \(lr, weight_decay"),
+        ("optim.flow.lr.x=1", r"below a value"),
+        ("optim.flow.lr=fast", r"optim.flow.lr: expected a number, got 'fast'"),
+        ("run.batch_size=2.5", r"run.batch_size: expected an integer"),
+        ("run.plot=maybe", r"run.plot: expected a boolean"),
+        ("optim.flow.schedule.kind=cosine", r"'cosine' is not one of tri_stage, inverse_sqrt, constant"),
+        ("optim.flow.betas=0.9", r"expected 2 comma-separated values"),
+        ("optim.flow.schedule.phases=0.5,0.5,0.5", r"--set optim.flow.schedule.phases=.*summing to 1"),
+        ("run.batch_size=0", r"run.batch_size must be >= 1"),
+        ("model.flow_heads=5", r"--set model.flow_heads=5: ModelConfig.flow_dim \(64\) must be divisible"),
+        ("optim.flow.lr", r"not of the form key=value"),
+    ],
+)
+def test_bad_overrides_name_the_key(item: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(train_preset("debug"), [item])
+
+
+def test_validation_of_sections() -> None:
+    with pytest.raises(ConfigError, match="betas"):
+        OptimizerConfig(lr=1e-4, weight_decay=0.1, betas=(0.9, 1.0))
+    with pytest.raises(ConfigError, match="init_scale"):
+        ScheduleConfig(init_scale=2.0)
+
+
+def test_to_dict_is_json_and_diff_names_leaves() -> None:
+    a = train_preset("debug")
+    b = apply_overrides(a, ["optim.vlm.lr=2e-4", "run.seed=3"])
+    da, db = to_dict(a), to_dict(b)
+    assert json.loads(json.dumps(da)) == da
+    assert da["optim"]["flow"]["betas"] == [0.9, 0.95]
+    assert config_diff(da, db) == ["optim.vlm.lr", "run.seed"]
+    keys = leaf_keys(a)
+    assert "optim.flow.schedule.phases" in keys and "model.flow_dim" in keys and "run.max_steps" in keys
+    assert "optim.flow" not in keys
+
+
+def test_cli_reports_unknown_key(tmp_path, capsys) -> None:
+    from flower_train.pretrain import main
+
+    rc = main(["--preset", "debug", "--soup", "x.json", "--output", str(tmp_path), "--set", "run.bath_size=4"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "unknown config key 'run.bath_size'" in err and "did you mean 'batch_size'" in err
+
+
+def test_world_size_check() -> None:
+    from flower_train.pretrain import check_world_size
+
+    check_world_size(2, {"WORLD_SIZE": "2"})
+    check_world_size(1, {})
+    with pytest.raises(SystemExit, match="WORLD_SIZE=2 processes but accelerate sees 1"):
+        check_world_size(1, {"WORLD_SIZE": "2"})
+    with pytest.raises(SystemExit, match="starts only one process"):
+        check_world_size(1, {"ACCELERATE_USE_CPU": "True", "MASTER_ADDR": "127.0.0.1"})
