@@ -208,7 +208,9 @@ class ShardReader:
                 while len(out) < stop - start:
                     out.append(next(it))
                     self._open = (ref.url, start + len(out), it, f)
-                return out, error
+                if error is not None:
+                    log.info("%s; succeeded on attempt %d", error, attempt + 1)
+                return out, None
             except FileNotFoundError as e:
                 self.close()
                 reason, error = "missing_shard", f"{ref.url}: shard file missing ({e.strerror})"

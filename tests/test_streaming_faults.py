@@ -1,0 +1,149 @@
+"""Faults (damaged tar, JPEG, npy, JSON, missing shard, HTTP errors) and remote reading with a cache."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import itertools
+import logging
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from soup_factory import Soup, Spec, make_soup, rewrite_member, sample_offset, stream_keys
+
+from flower_data.soup import load_soup
+from flower_data.streaming import make_loader
+from flower_data.streaming.partition import DatasetPartition
+from flower_data.streaming.reader import Missing, ShardReader, ShardRef
+
+
+def _shard(s: Soup, d: str, i: int) -> Path:
+    return s.path.parent / s.index.dataset(d).shards[i].name
+
+
+def test_faults_are_counted_by_reason_skipped_and_warned_once(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    s = make_soup(tmp_path, [Spec(name="d", episodes=4, steps=10, shards=2)], image_size=(8, 8))
+    k0, k1 = s.shard_keys["d"]
+    bad = {k0[1]: "bad_jpeg", k0[5]: "bad_npy", k0[9]: "bad_json"}
+    rewrite_member(_shard(s, "d", 0), k0[1], "primary.jpg", b"\xff\xd8\xff" + b"garbage" * 10)
+    rewrite_member(_shard(s, "d", 0), k0[5], "actions.npy", b"\x93NUMPY garbage")
+    rewrite_member(_shard(s, "d", 0), k0[9], "meta.json", b"{not json")
+    path1 = _shard(s, "d", 1)
+    cut = sample_offset(path1, k1[15]) + 100  # inside sample 15's first header: 15..19 are lost
+    path1.write_bytes(path1.read_bytes()[:cut])
+    bad.update({k: "truncated_tar" for k in k1[15:]})
+
+    loader = make_loader(str(s.path), batch_size=9, train=False, shuffle_buffer=6)
+    with caplog.at_level(logging.WARNING, logger="flower_data.streaming"):
+        keys = [k for b in itertools.islice(loader, 8) for k in b["key"]]  # 72 good samples, over two epochs
+    part = DatasetPartition(seed=0, dataset=0, shard_samples=(20, 20), num_streams=1, stream=0, window=6)
+    pos = loader.state_dict()["positions"][0][0]
+    expected_all = stream_keys(s, part, range(pos))
+    assert keys == [k for k in expected_all if k.split("/")[1] not in bad]
+    want: dict[str, int] = {}
+    for k in expected_all:
+        if (r := bad.get(k.split("/")[1])) is not None:
+            want[r] = want.get(r, 0) + 1
+    assert loader.stats()["skipped"] == dict(sorted(want.items()))
+    assert sum(want.values()) > 7  # the second epoch counted again
+    warnings = [r.getMessage() for r in caplog.records]
+    assert sum(str(_shard(s, "d", 0)) in w for w in warnings) == 1  # three bad samples, two epochs, one warning
+    assert sum(str(path1) in w for w in warnings) == 1
+
+
+def test_missing_shard_is_skipped_and_an_unreadable_dataset_fails_loudly(tmp_path: Path) -> None:
+    s = make_soup(
+        tmp_path,
+        [Spec(name="a", episodes=2, steps=10, shards=2), Spec(name="b", episodes=1, steps=4, shards=1)],
+        image_size=(8, 8),
+    )
+    _shard(s, "a", 1).unlink()
+    loader = make_loader(str(s.path), batch_size=8, train=False, shuffle_buffer=4)
+    keys = [k for b in itertools.islice(loader, 3) for k in b["key"]]
+    assert not any(k.split("/")[1] in s.shard_keys["a"][1] for k in keys if k.startswith("a/"))
+    assert loader.stats()["skipped"]["missing_shard"] >= 10
+    _shard(s, "b", 0).unlink()
+    with pytest.raises(RuntimeError, match="dataset 'b': no readable sample"):
+        list(itertools.islice(make_loader(str(s.path), batch_size=8, shuffle_buffer=4), 3))
+
+
+def test_remote_read_retries_where_it_helps(tmp_path: Path) -> None:
+    s = make_soup(tmp_path, [Spec(name="d", episodes=1, steps=6, shards=1)], image_size=(8, 8))
+    data = _shard(s, "d", 0).read_bytes()
+    calls = []
+
+    def flaky(url: str) -> io.BytesIO:
+        calls.append(url)
+        if len(calls) == 1:
+            raise OSError("connection reset")
+        return io.BytesIO(data)
+
+    ref = ShardRef(url="http://127.0.0.1:9/d.tar", samples=6, bytes=len(data), sha256="", cache_name="d/d.tar")
+    items, error = ShardReader(retries=3, retry_delay=0.0, opener=flaky).read(ref, 2, 5)
+    assert len(calls) == 2 and error is None
+    assert [i["__key__"].decode() for i in items if not isinstance(i, Missing)] == s.shard_keys["d"][0][2:5]
+    items, error = ShardReader(retries=2, retry_delay=0.0, opener=lambda u: (_ for _ in ()).throw(OSError("503"))).read(
+        ref, 0, 3
+    )
+    assert [getattr(i, "reason", None) for i in items] == ["http_error"] * 3 and "503" in (error or "")
+
+
+@contextlib.contextmanager
+def http_server(root: Path) -> Iterator[str]:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "http.server", "--bind", "127.0.0.1", str(port), "--directory", str(root)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(100):
+            try:
+                urllib.request.urlopen(url + "/soup.json", timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.05)
+        yield url
+    finally:
+        os.kill(proc.pid, 15)
+        proc.wait(timeout=10)
+
+
+def test_http_soup_with_cache_matches_local_and_counts_http_errors(tmp_path: Path) -> None:
+    s = make_soup(
+        tmp_path / "soup",
+        [Spec(name="a", episodes=3, steps=10, shards=3), Spec(name="b", episodes=2, steps=5, shards=2)],
+        image_size=(16, 16),
+    )
+    local = list(itertools.islice(make_loader(str(s.path), batch_size=8, seed=3), 6))
+    shard_bytes = [x.bytes for d in s.index.datasets for x in d.shards]
+    with http_server(s.path.parent) as url:
+        assert load_soup(url).shard_urls("a")[0].startswith("http://127.0.0.1")
+        limit = 2 * max(shard_bytes)
+        cache = tmp_path / "cache"
+        for kw in ({}, {"cache_dir": str(cache), "cache_limit_bytes": limit}):
+            remote = list(itertools.islice(make_loader(url, batch_size=8, seed=3, num_workers=1, **kw), 6))
+            for x, y in zip(local, remote, strict=True):
+                assert x["key"] == y["key"] and torch.equal(x["images"]["primary"], y["images"]["primary"])
+        cached = [p.stat().st_size for p in cache.rglob("*.tar")]
+        assert cached and sum(cached) <= limit + max(shard_bytes)
+        shutil.rmtree(cache)
+        (s.path.parent / s.index.dataset("a").shards[0].name).unlink()
+        loader = make_loader(url, batch_size=8, seed=3, retry_delay=0.01, cache_dir=str(cache))
+        batches = list(itertools.islice(loader, 4))
+        assert loader.stats()["skipped"].get("http_error", 0) >= 1
+        assert all(len(b["key"]) == 8 for b in batches)
+    assert np.all([len(b["key"]) == 8 for b in local])
