@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from flower_data.build import (
+    HIST_EDGES,
     STATE_DIR,
     BuildContext,
     BuildError,
@@ -81,13 +83,17 @@ class BuildResult:
     """Per-dataset report rows."""
     seconds: float
     """Wall time of the whole build."""
+    peak_task_rss_kib: int
+    """Largest peak RSS a task's worker process reported (KiB)."""
 
 
 def _timed(fn: Callable[[BuildContext, Any], dict[str, Any]]) -> Callable[[BuildContext, Any], dict[str, Any]]:
     def run(ctx: BuildContext, item: Any) -> dict[str, Any]:
         t0 = time.perf_counter()
         out = fn(ctx, item)
-        return {**out, "seconds": time.perf_counter() - t0}
+        # ru_maxrss (KiB on Linux): the worker process's peak so far, for the memory benchmark.
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return {**out, "seconds": time.perf_counter() - t0, "peak_rss_kib": int(peak)}
 
     run.__name__ = fn.__name__
     return run
@@ -151,8 +157,10 @@ def run_build(
 
     seconds = dict.fromkeys(names, 0.0)
     merged = {n: DatasetStats(dataset=n) for n in names}
+    peak_rss = 0
     for i, part in in_order(executor.map(timed_stats_task, ctx, tasks, "statistics")):
         t = tasks[i]
+        peak_rss = max(peak_rss, int(part.get("peak_rss_kib", 0)))
         merged[t.dataset].add(t.ordinal, part)
         seconds[t.dataset] += float(part.get("seconds", 0.0))
     check_skips([merged[n] for n in names], strict=options.strict)
@@ -163,7 +171,11 @@ def run_build(
     records: dict[int, dict[str, Any]] = {}
     for i, rec in executor.map(timed_write_task, ctx, plans, "write"):
         records[i] = rec
+        peak_rss = max(peak_rss, int(rec.get("peak_rss_kib", 0)))
         seconds[plans[i].task.dataset] += float(rec.get("seconds", 0.0))
+    reused = sum(1 for r in records.values() if r.get("reused"))
+    if reused:
+        log(f"write: {reused} of {len(plans)} tasks reused from an earlier run (their shards verified)")
 
     spaces = [SoupActionSpace.from_space(manifest.action_spaces[s]) for s in manifest.used_action_spaces()]
     soup_datasets: list[SoupDataset] = []
@@ -203,7 +215,7 @@ def run_build(
                 action_dim=space.dim,
             )
         )
-        hist = np.zeros((space.dim, 40), dtype=np.int64)
+        hist = np.zeros((space.dim, len(HIST_EDGES) - 1), dtype=np.int64)
         for _, r in mine:
             hist += np.asarray(r["hist"], dtype=np.int64)
         reports.append(
@@ -243,4 +255,5 @@ def run_build(
         plots_dir=plots_dir,
         datasets=tuple(reports),
         seconds=elapsed,
+        peak_task_rss_kib=peak_rss,
     )
