@@ -57,8 +57,11 @@ __all__ = [
     "episode_lengths",
     "generate",
     "main",
+    "tfds_features",
     "write",
     "write_all",
+    "write_kitchen",
+    "write_libero_hdf5",
     "write_rlds",
 ]
 
@@ -238,7 +241,8 @@ def write_rlds(
     return final
 
 
-def _write_kitchen(out: Path, episodes: list[TwinEpisode]) -> Path:
+def write_kitchen(out: Path, episodes: list[TwinEpisode]) -> Path:
+    """Write ``episodes`` as the kitchen zarr store ``<out>/real_kitchen_lang.zarr`` (atomic)."""
     import zarr
 
     final = out / f"{KITCHEN}.zarr"
@@ -261,7 +265,8 @@ def _write_kitchen(out: Path, episodes: list[TwinEpisode]) -> Path:
     return final
 
 
-def _write_libero_hdf5(out: Path, episodes: list[TwinEpisode], task: str = LIBERO_HDF5_TASK) -> Path:
+def write_libero_hdf5(out: Path, episodes: list[TwinEpisode], task: str = LIBERO_HDF5_TASK) -> Path:
+    """Write ``episodes`` as raw LIBERO task file ``<out>/libero_hdf5/<task>_demo.hdf5`` (atomic)."""
     import h5py
 
     folder = out / LIBERO_HDF5
@@ -305,9 +310,9 @@ def write(dataset: str, out: str | Path, episodes: int = 6, seed: int = 0) -> Pa
     out.mkdir(parents=True, exist_ok=True)
     eps = generate(dataset, episodes, seed)
     if dataset == KITCHEN:
-        return _write_kitchen(out, eps)
+        return write_kitchen(out, eps)
     if dataset == LIBERO_HDF5:
-        return _write_libero_hdf5(out, eps)
+        return write_libero_hdf5(out, eps)
     return write_rlds(out, RLDS_SPECS[dataset], eps)
 
 

@@ -1,0 +1,311 @@
+"""RLDS reader: a prepared TFDS dataset folder (``<root>/<name>/<version>``) through TFDS.
+
+    RldsSource(dataset, path, split, options)
+      .step_keys()    from features.json (no TensorFlow import)
+      .plan(n)        one slice per TFRecord file shard (TFDS split info), cut into <= n episodes
+      .read(slice)    the slice's records, read from its files only; images stay encoded
+
+Each record (one episode) is parsed with the dataset's own TFDS features, with ``steps`` read as
+a ``tfds.features.Sequence`` (stacked ``[T, ...]`` arrays rather than a nested ``tf.data``
+dataset). Image features are not decoded (their bytes are returned, as ``SkipDecoding`` would): the build job decodes
+straight to its target size. With ``images=False`` image features are left out of the parse
+spec, so their bytes are never copied out of the record.
+
+Keys: step fields flattened as ``observation/image_0``, ``action``, ``action_dict/joint_position``;
+episode fields (everything but ``steps``) as ``episode_metadata/file_path``, ``aspects/success``.
+Text comes back as ``str`` (unicode arrays per step); encoded images as ``list[bytes]``.
+
+Bad records: a record that does not parse (missing key, wrong dtype or shape) is one ``Skip``;
+a damaged or truncated TFRecord file cannot be read past the damage, so the damaged record and
+every later episode of that file within the slice each get a ``corrupt_record`` Skip (their
+number is known from the split's shard lengths). Options: ``verify_images`` (bool, default
+True) decodes every frame cheaply to check it (see ``_common.check_frames``).
+
+TensorFlow runs on CPU only: GPUs are hidden from it before its first op.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+from collections.abc import Iterator, Mapping
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
+from flower_data.sources._common import (
+    StepSpec,
+    check_episode,
+    check_errors_arg,
+    check_options,
+    episode_ranges,
+    flatten,
+    guarded,
+)
+
+OPTIONS: dict[str, type] = {"verify_images": bool}
+
+
+def import_tf() -> Any:
+    """TensorFlow, hidden from GPUs (they belong to the trainer) and quiet."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    import tensorflow as tf
+
+    with contextlib.suppress(RuntimeError, ValueError):  # already initialised: leave as the caller set it
+        tf.config.set_visible_devices([], "GPU")
+    tf.get_logger().setLevel("ERROR")
+    return tf
+
+
+def _spec_of(node: Mapping[str, Any]) -> StepSpec | None:
+    if "image" in node:
+        im = node["image"]
+        dims = tuple(int(d) for d in im.get("shape", {}).get("dimensions", []))
+        return StepSpec(kind="image", shape=dims, dtype="uint8", encoding=im.get("encodingFormat") or "png")
+    if "text" in node:
+        return StepSpec(kind="text", dtype="str")
+    if "tensor" in node:
+        t = node["tensor"]
+        if t.get("dtype") == "string":
+            return StepSpec(kind="text", dtype="str")
+        dims = tuple(int(d) for d in t.get("shape", {}).get("dimensions", []))
+        return StepSpec(kind="tensor", shape=dims, dtype=t["dtype"])
+    return None
+
+
+def _walk(node: Mapping[str, Any], prefix: str, out: dict[str, StepSpec]) -> None:
+    if "featuresDict" in node:
+        for k, v in node["featuresDict"]["features"].items():
+            _walk(v, f"{prefix}{k}/", out)
+        return
+    spec = _spec_of(node)
+    if spec is not None:
+        out[prefix.rstrip("/")] = spec
+
+
+def specs_from_features_json(path: Path) -> tuple[dict[str, StepSpec], dict[str, StepSpec]]:
+    """(step field specs, episode field specs) from a TFDS ``features.json``."""
+    root = json.loads(path.read_text())
+    steps: dict[str, StepSpec] = {}
+    episode: dict[str, StepSpec] = {}
+    for k, v in root["featuresDict"]["features"].items():
+        if k == "steps":
+            _walk(v["sequence"]["feature"], "", steps)
+        else:
+            _walk(v, f"{k}/", episode)
+    return steps, episode
+
+
+_PARSE_KEY = re.compile(r"(?:[Kk]ey|Feature|Name):? (steps/[\w/]+|\w+/[\w/]+)")
+
+
+def classify_parse_error(message: str) -> tuple[str, str | None]:
+    """(reason, field) for a TF example-parsing error message."""
+    m = _PARSE_KEY.search(message)
+    field = m.group(1).removeprefix("steps/") if m else None
+    if "required but could not be found" in message or "is required" in message:
+        return "missing_key", field
+    if "Data types don't match" in message or "data type" in message.lower():
+        return "wrong_dtype", field
+    if any(w in message.lower() for w in ("shape", "values size", "number of", "divisible")):
+        return "wrong_shape", field
+    return "corrupt_record", field
+
+
+def _to_text(arr: np.ndarray) -> np.ndarray:
+    return np.array([b.decode("utf-8", errors="replace") for b in arr.reshape(-1)], dtype=str)
+
+
+def _plain(value: Any) -> Any:
+    """A metadata value as plain Python (str, bool, int, float or list)."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", errors="replace")
+    if isinstance(value, np.ndarray):
+        if value.ndim == 0:
+            return _plain(value.item())
+        return [_plain(v) for v in value.tolist()]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class RldsSource:
+    """One split of a prepared TFDS (RLDS) dataset folder."""
+
+    format = "rlds"
+
+    def __init__(self, dataset: str, path: str, split: str = "train", options: Mapping[str, Any] | None = None) -> None:
+        options = options or {}
+        check_options(dataset, self.format, options, OPTIONS)
+        self.dataset = dataset
+        self.path = str(path)
+        self.split = split
+        self.verify_images = bool(options.get("verify_images", True))
+        folder = Path(path)
+        missing = [n for n in ("features.json", "dataset_info.json") if not (folder / n).is_file()]
+        if missing:
+            raise ValueError(
+                f"dataset {dataset!r}: {path} is not a prepared TFDS dataset folder "
+                f"(<root>/<name>/<version> with features.json and dataset_info.json); missing {missing}"
+            )
+        self.step_specs, self.episode_specs = specs_from_features_json(folder / "features.json")
+        self._builder: Any = None
+        self._readers: dict[bool, tuple[Any, Any]] = {}
+        self._file_list: list[tuple[Path, int]] | None = None
+
+    # -- cheap metadata ------------------------------------------------------------------------
+
+    def step_keys(self) -> set[str]:
+        return set(self.step_specs)
+
+    def image_keys(self) -> set[str]:
+        return {k for k, s in self.step_specs.items() if s.kind == "image"}
+
+    @property
+    def builder(self) -> Any:
+        if self._builder is None:
+            import_tf()
+            import tensorflow_datasets as tfds
+
+            self._builder = tfds.builder_from_directory(self.path)
+        return self._builder
+
+    def _files(self) -> list[tuple[Path, int]]:
+        if self._file_list is not None:
+            return self._file_list
+        splits = self.builder.info.splits
+        if self.split not in splits:
+            raise ValueError(
+                f"dataset {self.dataset!r}: no split {self.split!r} in {self.path}; splits: {sorted(splits)}"
+            )
+        info = splits[self.split]
+        self._file_list = [(Path(p), int(n)) for p, n in zip(info.filepaths, info.shard_lengths, strict=True)]
+        return self._file_list
+
+    def num_episodes(self) -> int:
+        return sum(n for _, n in self._files())
+
+    def plan(self, max_episodes: int) -> list[ReadSlice]:
+        counts = [(p.name, n) for p, n in self._files()]
+        return [
+            ReadSlice(
+                dataset=self.dataset, format=self.format, path=self.path, split=self.split, start=a, stop=b, file=name
+            )
+            for name, a, b in episode_ranges(self.dataset, counts, max_episodes)
+        ]
+
+    # -- reading -------------------------------------------------------------------------------
+
+    def _reader(self, images: bool) -> tuple[Any, Any]:
+        """(features to parse a record with, decoders) for ``images``."""
+        if images not in self._readers:
+            import tensorflow_datasets as tfds
+
+            f = tfds.features
+            features = self.builder.info.features
+
+            # Image features are parsed as the plain byte strings they are stored as: the same
+            # effect as ``tfds.decode.SkipDecoding``, whose per-frame ``map_fn`` costs more than
+            # the rest of the parse together.
+            def as_bytes(fd: Any) -> dict[str, Any]:
+                out: dict[str, Any] = {}
+                for k, v in fd.items():
+                    if isinstance(v, f.FeaturesDict):
+                        out[k] = as_bytes(v)
+                    elif isinstance(v, f.Image):
+                        if images:
+                            out[k] = f.Tensor(shape=(), dtype=np.object_)
+                    else:
+                        out[k] = v
+                return out
+
+            steps = features["steps"].feature
+            reading = f.FeaturesDict(
+                {"steps": f.Sequence(as_bytes(steps)), **{k: v for k, v in features.items() if k != "steps"}}
+            )
+            decoders = None
+            self._readers[images] = (reading, decoders)
+        return self._readers[images]
+
+    def _decode(self, raw: Any, episode_id: str, index: int, images: bool) -> RawEpisode:
+        tf = import_tf()
+        reading, decoders = self._reader(images)
+        try:
+            ex = reading.deserialize_example(raw, decoders=decoders)
+        except tf.errors.OpError as e:
+            reason, field = classify_parse_error(e.message)
+            raise EpisodeError(self.dataset, episode_id, field, reason, f"record does not parse: {e.message}") from None
+        steps: dict[str, Any] = {}
+        for key, value in flatten(ex["steps"]).items():
+            arr = value.numpy()
+            kind = self.step_specs[key].kind
+            steps[key] = _to_text(arr) if kind == "text" else ([bytes(b) for b in arr] if kind == "image" else arr)
+        # TFDS parses an absent sequence feature as zero-length: that is a missing key, not a short field.
+        lengths = {k: len(v) for k, v in steps.items()}
+        if lengths and max(lengths.values()) > 0:
+            for key, n in lengths.items():
+                if n == 0:
+                    raise EpisodeError(
+                        self.dataset, episode_id, key, "missing_key", f"record has no values for {key!r}"
+                    )
+        metadata = {k: _plain(v.numpy()) for k, v in flatten({k: v for k, v in ex.items() if k != "steps"}).items()}
+        specs = self.step_specs if images else {k: s for k, s in self.step_specs.items() if s.kind != "image"}
+        check_episode(self.dataset, episode_id, steps, specs, verify_images=self.verify_images)
+        return RawEpisode(dataset=self.dataset, index=index, episode_id=episode_id, steps=steps, metadata=metadata)
+
+    def _read_file(
+        self, path: Path, n_records: int, offset: int, a: int, b: int, images: bool, errors: str
+    ) -> Iterator[RawEpisode | Skip]:
+        """Records ``[a, b)`` of one file (local numbering); ``offset`` = global index of record 0."""
+        tf = import_tf()
+        records = iter(tf.data.TFRecordDataset(str(path)).skip(a).take(b - a))
+        for local in range(a, b):
+            episode_id = f"{path.name} #{local}"
+            try:
+                raw = next(records)
+            except StopIteration:
+                problem = f"{path.name} ends after {local} of the {n_records} records its split info lists (truncated)"
+            except tf.errors.OpError as e:
+                problem = f"record {local} of {path.name} is unreadable ({type(e).__name__}: {e.message})"
+            else:
+                decode = partial(self._decode, raw, episode_id, offset + local, images)
+                yield from guarded(errors, offset + local, decode)
+                continue
+            # The file cannot be read past the damage: every remaining episode of it is lost.
+            lost = b - local
+            detail = f"{problem}; the rest of the file cannot be trusted: {lost} episode(s) of this slice lost"
+            if errors == "raise":
+                raise EpisodeError(self.dataset, episode_id, None, "corrupt_record", detail)
+            for rest in range(local, b):
+                yield Skip(
+                    dataset=self.dataset,
+                    index=offset + rest,
+                    episode_id=f"{path.name} #{rest}",
+                    reason="corrupt_record",
+                    detail=detail,
+                )
+            return
+
+    def read(self, part: ReadSlice, *, images: bool = True, errors: str = "raise") -> Iterator[RawEpisode | Skip]:
+        check_errors_arg(errors)
+        if part.split != self.split or part.format != self.format:
+            raise ValueError(
+                f"dataset {self.dataset!r}: slice {part.label()} is not of this {self.format} split {self.split!r}"
+            )
+        files = self._files()
+        total = sum(n for _, n in files)
+        if part.stop > total:
+            raise ValueError(
+                f"dataset {self.dataset!r}: slice {part.label()} runs past the {total} episodes of the split"
+            )
+        offset = 0
+        for path, n in files:
+            a, b = max(part.start, offset), min(part.stop, offset + n)
+            if a < b:
+                yield from self._read_file(path, n, offset, a - offset, b - offset, images, errors)
+            offset += n
