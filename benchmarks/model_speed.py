@@ -106,7 +106,7 @@ def bench_train(policy, args, device, dtype) -> dict[str, float]:
     }
     if device.type == "cuda":
         out["train_peak_mem_gb"] = torch.cuda.max_memory_allocated(device) / 1e9
-    del opt
+    opt.state.clear()  # free the moments before the inference measurements
     policy.zero_grad(set_to_none=True)
     return out
 

@@ -87,10 +87,13 @@ def test_florence2_directory_loads_through_the_user_path(tmp_path):
     for key, value in ours.items():
         if key == "flow_token":
             continue
-        src = {"vision_tower.": "vision_tower.", "projector.": "multi_modal_projector.",
-               "text_encoder.": "language_model.encoder."}
+        src = {
+            "vision_tower.": "vision_tower.",
+            "projector.": "multi_modal_projector.",
+            "text_encoder.": "language_model.encoder.",
+        }
         prefix = next(p for p in src if key.startswith(p))
-        assert torch.equal(value, theirs[src[prefix] + key[len(prefix):]]), key
+        assert torch.equal(value, theirs[src[prefix] + key[len(prefix) :]]), key
     assert not any("decoder" in k for k in ours)
     assert policy.tokenizer("Task: x")["input_ids"] == build_tiny_tokenizer()("Task: x")["input_ids"]
 

@@ -65,7 +65,17 @@ def test_cli_json(capsys):
 def test_cli_table_names_every_component(capsys):
     assert params.main(["--preset", "flower"]) == 0
     text = capsys.readouterr().out
-    for label in ("ViT", "VLM text encoder", "action encoders", "action decoders", "Global-AdaLN",
-                  "condition projection", "condition norm", "timestep embedder", "frequency embedder",
-                  "Flow Transformer", "total"):
+    for label in (
+        "ViT",
+        "VLM text encoder",
+        "action encoders",
+        "action decoders",
+        "Global-AdaLN",
+        "condition projection",
+        "condition norm",
+        "timestep embedder",
+        "frequency embedder",
+        "Flow Transformer",
+        "total",
+    ):
         assert label in text

@@ -186,8 +186,14 @@ def test_parameter_groups_partition_trainable_params():
     skip = p.no_weight_decay_names()
     assert "flow.blocks.0.self_attn.qkv.weight" not in skip
     assert "heads.encoders.eef_delta.fc1.weight" not in skip
-    for name in ("flow.blocks.0.norm1.weight", "flow.blocks.0.adaln.up.weight", "heads.global_adaln.eef_delta.linear.weight",
-                 "heads.encoders.eef_delta.fc1.bias", "vlm.text_encoder.embed_tokens.weight", "cond_proj.norm.weight"):
+    for name in (
+        "flow.blocks.0.norm1.weight",
+        "flow.blocks.0.adaln.up.weight",
+        "heads.global_adaln.eef_delta.linear.weight",
+        "heads.encoders.eef_delta.fc1.bias",
+        "vlm.text_encoder.embed_tokens.weight",
+        "cond_proj.norm.weight",
+    ):
         assert name in skip, name
     for part in ("vlm", "flow"):
         decay, no_decay = p.parameter_groups(part, 0.1)

@@ -57,7 +57,9 @@ def make_batch(
     dim_mask_BA = torch.arange(A)[None, :] < dims_B[:, None]
     actions = (torch.rand(B, horizon, A, generator=g) * 2 - 1) * dim_mask_BA[:, None, :]
     batch: dict[str, Any] = {
-        "images": {v: torch.randint(0, 256, (B, 3, image_size, image_size), generator=g, dtype=torch.uint8) for v in views},
+        "images": {
+            v: torch.randint(0, 256, (B, 3, image_size, image_size), generator=g, dtype=torch.uint8) for v in views
+        },
         "prompt": list(prompts) if prompts is not None else [PROMPTS[i % len(PROMPTS)] for i in range(B)],
         "actions": actions.float(),
         "action_dim_mask": dim_mask_BA,
