@@ -1,0 +1,153 @@
+"""Zarr reader on the kitchen twin: exact read-back (v3 and v2 stores), planning, bad input."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import factories
+import numpy as np
+import pytest
+import zarr
+
+from flower_data import synth
+from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
+from flower_data.sources import open_source
+from flower_data.sources.zarr_store import ZarrSource
+
+EPISODES = 5
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return factories.write_kitchen(tmp_path_factory.mktemp("kitchen"), EPISODES, seed=4)
+
+
+@pytest.fixture()
+def copy(store: Path, tmp_path: Path) -> Path:
+    shutil.copytree(store, tmp_path / "k.zarr")
+    return tmp_path / "k.zarr"
+
+
+def _read(path: Path, max_episodes: int = 2, **kw: object) -> list[RawEpisode | Skip]:
+    src = open_source("kitchen", "zarr", str(path))
+    return [e for p in src.plan(max_episodes) for e in src.read(p, **kw)]  # type: ignore[arg-type]
+
+
+def _check_equal(got: list[RawEpisode | Skip], truth: list[synth.TwinEpisode]) -> None:
+    assert len(got) == len(truth)
+    for i, (ep, want) in enumerate(zip(got, truth, strict=True)):
+        assert isinstance(ep, RawEpisode) and ep.index == i and ep.episode_id == f"episode {i}"
+        for key, value in want.steps.items():
+            np.testing.assert_array_equal(ep.steps[key], value, err_msg=key)
+            assert np.asarray(ep.steps[key]).dtype == value.dtype
+        assert list(ep.steps["language_instruction"]) == [want.metadata["language"]] * want.length
+        assert ep.metadata == {"language": want.metadata["language"], "episode": i}
+
+
+def test_read_back_equals_what_synth_wrote(store: Path) -> None:
+    truth = synth.generate(synth.KITCHEN, EPISODES, seed=4)
+    _check_equal(_read(store), truth)
+    src = open_source("kitchen", "zarr", str(store))
+    assert src.step_keys() == {"image_top", "image_side", "joint_state", "gripper", "action", "language_instruction"}
+
+
+def test_reads_a_zarr_v2_store(tmp_path: Path) -> None:
+    truth = synth.generate(synth.KITCHEN, 3, seed=5)
+    g = zarr.open_group(str(tmp_path / "v2.zarr"), mode="w", zarr_format=2)
+    for key in truth[0].steps:
+        arr = np.concatenate([ep.steps[key] for ep in truth])
+        g.create_array(f"data/{key}", shape=arr.shape, dtype=arr.dtype)[:] = arr
+    ends = np.cumsum([ep.length for ep in truth]).astype(np.int64)
+    g.create_array("meta/episode_ends", shape=ends.shape, dtype=np.int64)[:] = ends
+    lang = np.array([ep.metadata["language"] for ep in truth], dtype=str)
+    g.create_array("meta/language", shape=lang.shape, dtype=str)[:] = lang
+    _check_equal(_read(tmp_path / "v2.zarr"), truth)
+
+
+@pytest.mark.parametrize("max_episodes", [1, 2, 7])
+def test_plan_covers_every_episode_once_and_pieces_equal_the_whole(store: Path, max_episodes: int) -> None:
+    src = open_source("kitchen", "zarr", str(store))
+    plan = src.plan(max_episodes)
+    assert [i for p in plan for i in range(p.start, p.stop)] == list(range(EPISODES))
+    assert all(p.num_episodes <= max_episodes for p in plan)
+    whole = list(
+        src.read(ReadSlice(dataset="kitchen", format="zarr", path=str(store), split="train", start=0, stop=EPISODES))
+    )
+    pieces = [e for p in plan for e in src.read(p)]
+    for a, b in zip(pieces, whole, strict=True):
+        assert isinstance(a, RawEpisode) and isinstance(b, RawEpisode) and a.index == b.index
+        np.testing.assert_array_equal(a.steps["image_top"], b.steps["image_top"])
+
+
+def test_images_false_leaves_pixels_out(store: Path) -> None:
+    ep = _read(store, images=False)[0]
+    assert isinstance(ep, RawEpisode) and set(ep.steps) == {"joint_state", "gripper", "action", "language_instruction"}
+
+
+def _rewrite(path: Path, key: str, arr: np.ndarray) -> None:
+    g = zarr.open_group(str(path), mode="r+")
+    del g[key]
+    g.create_array(key, shape=arr.shape, dtype=arr.dtype)[:] = arr
+
+
+def _ends(path: Path) -> np.ndarray:
+    return np.asarray(zarr.open_group(str(path), mode="r")["meta/episode_ends"][:])
+
+
+def _data(path: Path, key: str) -> np.ndarray:
+    return np.asarray(zarr.open_group(str(path), mode="r")[f"data/{key}"][:])
+
+
+def test_nan_and_inf(copy: Path) -> None:
+    ends = _ends(copy)
+    action, state = _data(copy, "action"), _data(copy, "joint_state")
+    action[ends[0] + 2, 3] = np.nan  # episode 1
+    state[ends[2] + 1, 0] = np.inf  # episode 3
+    _rewrite(copy, "data/action", action)
+    _rewrite(copy, "data/joint_state", state)
+    out = _read(copy, errors="skip")
+    assert [getattr(e, "reason", "ok") for e in out] == ["ok", "nan_action", "ok", "non_finite", "ok"]
+    assert isinstance(out[1], Skip) and out[1].field == "action" and "first at step 2" in out[1].detail
+    with pytest.raises(EpisodeError, match=r"'kitchen', episode episode 1, field 'action': nan_action"):
+        _read(copy)
+
+
+def test_empty_episode_and_short_array(copy: Path) -> None:
+    ends = _ends(copy)
+    _rewrite(copy, "meta/episode_ends", np.insert(ends, 2, ends[1]))  # a zero-length episode 2
+    lang = np.asarray(zarr.open_group(str(copy), mode="r")["meta/language"][:])
+    _rewrite(copy, "meta/language", np.insert(lang, 2, "nothing"))
+    _rewrite(copy, "data/gripper", _data(copy, "gripper")[:-3])  # the last episode runs past it
+    out = _read(copy, errors="skip")
+    reasons = [getattr(e, "reason", "ok") for e in out]
+    assert reasons == ["ok", "ok", "empty_episode", "ok", "ok", "inconsistent_length"]
+
+
+def test_wrong_image_dtype_and_channels(copy: Path) -> None:
+    _rewrite(copy, "data/image_side", _data(copy, "image_side").astype(np.float32))
+    _rewrite(copy, "data/image_top", _data(copy, "image_top")[..., :2])
+    src = open_source("kitchen", "zarr", str(copy))
+    out = [e for e in src.read(src.plan(10)[0], errors="skip")]
+    assert {(getattr(e, "reason", ""), getattr(e, "field", "")) for e in out} <= {
+        ("wrong_dtype", "image_side"),
+        ("wrong_shape", "image_top"),
+    }
+    assert all(isinstance(e, Skip) for e in out)
+
+
+def test_unreadable_chunk_is_a_corrupt_record(copy: Path) -> None:
+    chunk = sorted(p for p in (copy / "data" / "joint_state").rglob("*") if p.is_file() and p.name != "zarr.json")[0]
+    chunk.write_bytes(b"\x00garbage" * 7)
+    out = _read(copy, max_episodes=10, errors="skip")
+    assert all(isinstance(e, Skip) and e.reason == "corrupt_record" and e.field == "joint_state" for e in out)
+
+
+def test_not_a_store_and_bad_episode_ends(tmp_path: Path, copy: Path) -> None:
+    with pytest.raises(ValueError, match=r"'kitchen'.*not a replay-buffer zarr store"):
+        ZarrSource("kitchen", str(tmp_path / "nope.zarr"))
+    _rewrite(copy, "meta/episode_ends", _ends(copy)[::-1].copy())
+    with pytest.raises(ValueError, match="episode_ends must be a 1-D non-decreasing"):
+        ZarrSource("kitchen", str(copy))
+    with pytest.raises(ValueError, match="one split"):
+        ZarrSource("kitchen", str(copy), split="val")
