@@ -1,7 +1,7 @@
 """Value generators for ``flower_data.synth``: one function per source, returning flattened step
 fields ``[T, ...]`` and flattened episode fields in the conventions ``shared/DATASETS.md`` states
 (bridge gripper continuous, 1 = open; fractal relative gripper commands; DROID gripper 1 = closed;
-LIBERO gripper -1 open / +1 close, images upside down; kitchen gripper continuous, to be binarised).
+LIBERO gripper -1 open / +1 close, raw HDF5 images upside down, RLDS upright; kitchen gripper continuous, to be binarised).
 """
 
 from __future__ import annotations
@@ -313,10 +313,12 @@ def _libero(dataset: str) -> Any:
         action[:, :6] = rng.normal(0.0, 0.25, (n, 6)).clip(-0.9375, 0.9375)
         action[:, 6] = np.where(close, 1.0, -1.0)  # LIBERO: -1 open, +1 close
         instruction = _INSTRUCTIONS[dataset][i % 2]
-        # The simulator renders upside down; the RLDS release keeps that (rotated 180 degrees).
+        # The simulator renders upside down; the RLDS releases were rotated 180 degrees from it
+        # when converted, so they are upright (``frames`` is the upright scene). The raw HDF5
+        # twin below keeps the simulator's upside-down frames.
         steps = {
-            "observation/image": frames(n, 256, 256, episode=i, view=0)[:, ::-1, ::-1].copy(),
-            "observation/wrist_image": frames(n, 256, 256, episode=i, view=3)[:, ::-1, ::-1].copy(),
+            "observation/image": frames(n, 256, 256, episode=i, view=0),
+            "observation/wrist_image": frames(n, 256, 256, episode=i, view=3),
             "observation/state": f32(np.concatenate([eef, axis_angle, fingers], axis=1)),
             "observation/joint_state": f32(franka_joints(rng, n)),
             "action": f32(action),

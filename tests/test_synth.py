@@ -118,15 +118,17 @@ def test_droid_joints_success_failure_and_empty_instructions() -> None:
     assert any(empty) and not all(empty)
 
 
-def test_libero_gripper_and_upside_down_images() -> None:
-    ep = synth.generate("libero_10_no_noops", 2)[0]
-    assert set(np.unique(ep.steps["action"][:, 6])) == {-1.0, 1.0}
-    img = ep.steps["observation/image"]
-    again = synth.generate("libero_10_no_noops", 2)[0].steps["observation/image"]
-    np.testing.assert_array_equal(img, again)
+def test_libero_gripper_and_image_orientation() -> None:
     from flower_data.synth_values import frames
 
-    np.testing.assert_array_equal(img[:, ::-1, ::-1], frames(ep.length, 256, 256, episode=0, view=0))
+    ep = synth.generate("libero_10_no_noops", 2)[0]
+    assert set(np.unique(ep.steps["action"][:, 6])) == {-1.0, 1.0}
+    # RLDS releases are upright (rotated 180 degrees from the simulator); raw HDF5 is upside down.
+    np.testing.assert_array_equal(ep.steps["observation/image"], frames(ep.length, 256, 256, episode=0, view=0))
+    raw = synth.generate("libero_hdf5", 2)[0]
+    np.testing.assert_array_equal(
+        raw.steps["obs/agentview_rgb"][:, ::-1, ::-1], frames(raw.length, 128, 128, episode=0, view=0)
+    )
 
 
 def test_cli_writes_selected_twins(tmp_path: Path) -> None:
