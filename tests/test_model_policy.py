@@ -232,3 +232,21 @@ def test_config_validation_names_the_field():
         ModelConfig.from_dict({"nope": 1})
     with pytest.raises(ValueError, match="duplicate"):
         FlowerPolicy(model_preset("debug"), [SPACES[0], SPACES[0]])
+
+
+def test_two_views_are_encoded_in_config_order():
+    p = build(seed=10, image_views=("primary", "wrist")).eval()
+    batch = make_batch([0, 1], views=("wrist", "primary"))
+    ctx, _ = p.encode_context(batch)
+    assert ctx.shape[1] == 2 * p.vlm.tokens_for_size(64, 64) + p.config.prompt_tokens + 1
+    swapped = dict(batch, images={"primary": batch["images"]["wrist"], "wrist": batch["images"]["primary"]})
+    assert not torch.allclose(p.encode_context(swapped)[0], ctx)
+    with pytest.raises(ValueError, match="lacks views"):
+        p.encode_context(make_batch([0]))
+
+
+def test_proprio_in_batch_without_proprio_model_warns(policy):
+    batch = make_batch([0], proprio_dim=3)
+    policy._warned_proprio = False
+    with pytest.warns(UserWarning, match="proprio_dim=0"):
+        policy.velocity(batch, *probe(batch))

@@ -31,6 +31,7 @@ action tokens x_BHD from the space's encoder; N FlowBlocks; the space's decoder 
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -116,6 +117,7 @@ class FlowerPolicy(nn.Module):
         D = config.flow_dim
         self.cond_proj = ContextProjection(self.vlm.width, D, config.projection_order)
         self.context_dropout = nn.Dropout(config.context_dropout)
+        self._warned_proprio = False
         self.time_embedder = SinusoidEmbedder(D, config.time_features, scale=1000.0, max_period=10000.0)
         self.freq_embedder = SinusoidEmbedder(D, config.time_features, scale=1.0, max_period=1000.0)
         self.heads = ActionHeads(
@@ -166,6 +168,9 @@ class FlowerPolicy(nn.Module):
                 )
                 # LN of an all-zero row stays zero, so samples without proprio add nothing.
                 c_BD = c_BD + stateless_layer_norm(p_BD)
+        elif batch.get("proprio") is not None and not self._warned_proprio:
+            warnings.warn("batch carries 'proprio' but the model has proprio_dim=0: ignored", stacklevel=2)
+            self._warned_proprio = True
         return c_BD
 
     def velocity_from_context(
