@@ -306,9 +306,8 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
                 acc.backward(out["loss"] / optim.grad_accum)
             per = out["loss_per_sample"].detach().double()
             if keys_file is not None:
-                names = [dataset_names[i] for i in batch["dataset"].tolist()]
-                keys = [f"{n}/{k}" for n, k in zip(names, batch["key"], strict=True)]
-                record = {"step": step + 1, "micro": micro, "loss": float(out["loss"]), "keys": keys}
+                # Keys are "<dataset>/<episode>_<step>" (the loader's), unique across the soup.
+                record = {"step": step + 1, "micro": micro, "loss": float(out["loss"].detach()), "keys": batch["key"]}
                 keys_file.write(json.dumps(record) + "\n")
             win["loss"] += out["loss"].detach().double()
             win["micro"] += 1

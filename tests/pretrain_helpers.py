@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -16,13 +17,13 @@ from soup_factory import Spec, make_soup
 REPO = Path(__file__).resolve().parents[1]
 
 
-def small_soup(root: Path) -> Path:
-    """Two datasets on two action spaces (7-dim eef_delta, 8-dim joint_pos): 120 samples, 5 shards."""
+def small_soup(root: Path, scale: int = 1) -> Path:
+    """Two datasets on two action spaces (7-dim eef_delta, 8-dim joint_pos): 120 * scale samples, 5 shards."""
     soup = make_soup(
         root,
         [
-            Spec(name="alpha", episodes=6, steps=12, shards=3),
-            Spec(name="beta", action_space="joint_pos", episodes=4, steps=12, shards=2, weight=0.5),
+            Spec(name="alpha", episodes=6 * scale, steps=12, shards=3),
+            Spec(name="beta", action_space="joint_pos", episodes=4 * scale, steps=12, shards=2, weight=0.5),
         ],
         chunk_length=8,
         image_size=(32, 32),
@@ -97,10 +98,8 @@ def records(run_dir: Path) -> list[dict]:
         return []
     out = []
     for line in path.read_text().splitlines():
-        try:
+        with contextlib.suppress(json.JSONDecodeError):
             out.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass
     return out
 
 

@@ -31,7 +31,7 @@ def test_kill_and_resume_gives_identical_losses(tmp_path, workers: int) -> None:
     assert seen < STEPS
     before = losses(cut_dir)
     assert max(before) >= 22  # steps past the last checkpoint were logged and must be redone
-    (last_step, last_ckpt), *_ = reversed(list_checkpoints(cut_dir))
+    (last_step, _last_ckpt), *_ = reversed(list_checkpoints(cut_dir))
     assert last_step == 20, list_checkpoints(cut_dir)
 
     run(single([*pretrain_args(soup, cut_dir, steps=STEPS, workers=workers), "--resume", "auto"]), tmp_path / "res.log")
