@@ -1,0 +1,119 @@
+"""Checkpoints: atomic folders, keep-last-K, `--resume auto` skips incomplete ones, exact state round trip."""
+
+from __future__ import annotations
+
+import json
+import random
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from flower_train.checkpoint import (
+    capture_rng,
+    checkpoint_name,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    resolve_resume,
+    restore_rng,
+    save_checkpoint,
+)
+from flower_train.schedule import build_optimizers
+from flower_train.train_config import train_preset
+
+
+@pytest.fixture(scope="module")
+def trained():
+    from accelerate import Accelerator
+
+    from flower_train.model.flower import FlowerPolicy
+
+    cfg = train_preset("debug")
+    torch.manual_seed(0)
+    model = FlowerPolicy(cfg.model, [{"name": "eef_delta", "dim": 7, "gripper": [6]}])
+    opt_f, opt_v = build_optimizers(
+        model.named_flow_parameters(), model.named_vlm_parameters(), lambda n, p: False, cfg.optim, 10
+    )
+    acc = Accelerator(cpu=True)
+    model, opt_f, opt_v = acc.prepare(model, opt_f, opt_v)
+    # One real update so that both AdamW states hold moments.
+    for p in model.parameters():
+        if p.requires_grad:
+            p.grad = torch.full_like(p, 0.01)
+    opt_f.step()
+    opt_v.step()
+    return acc, model, opt_f, opt_v
+
+
+def test_save_keeps_last_k_and_leaves_no_temp(tmp_path, trained) -> None:
+    acc, *_ = trained
+    for step in (1, 2, 3, 4):
+        save_checkpoint(acc, tmp_path, step=step, loader_state={"batches": step}, keep_last=2)
+    assert [s for s, _ in list_checkpoints(tmp_path)] == [3, 4]
+    names = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    assert names == [checkpoint_name(3), checkpoint_name(4)]
+    meta = json.loads((tmp_path / "checkpoints" / checkpoint_name(4) / "meta.json").read_text())
+    assert meta["step"] == 4 and meta["complete"] and meta["world_size"] == 1
+    assert {"model.safetensors", "optimizer.bin", "optimizer_1.bin", "loader_rank0.json", "rng_rank0.json"} <= set(
+        meta["files"]
+    )
+
+
+def test_resume_auto_skips_incomplete_checkpoints(tmp_path, trained) -> None:
+    acc, *_ = trained
+    save_checkpoint(acc, tmp_path, step=4, loader_state={}, keep_last=5)
+    good = tmp_path / "checkpoints" / checkpoint_name(4)
+    root = tmp_path / "checkpoints"
+    shutil.copytree(good, root / f".tmp-{checkpoint_name(9)}")  # killed while saving
+    (root / checkpoint_name(6)).mkdir()  # no meta.json
+    shutil.copytree(good, root / checkpoint_name(7))
+    (root / checkpoint_name(7) / "meta.json").write_text(json.dumps({**json.loads((good / "meta.json").read_text())}))
+    (root / checkpoint_name(7) / "optimizer_1.bin").unlink()  # a listed file is missing (and the step differs)
+    shutil.copytree(good, root / checkpoint_name(8))
+    (root / checkpoint_name(8) / "meta.json").write_text("{not json")
+    assert latest_checkpoint(tmp_path) == good
+    assert resolve_resume("auto", tmp_path) == good
+    assert resolve_resume(None, tmp_path) is None
+    assert resolve_resume("auto", tmp_path / "empty") is None
+    with pytest.raises(ValueError, match="not a complete checkpoint folder"):
+        resolve_resume(str(root / checkpoint_name(6)), tmp_path)
+
+
+def test_load_restores_weights_optimizer_and_loader_state(tmp_path, trained) -> None:
+    acc, model, _, opt_v = trained
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    exp_avg = {i: s["exp_avg"].clone() for i, s in enumerate(opt_v.state_dict()["state"].values())}
+    path = save_checkpoint(acc, tmp_path, step=5, loader_state={"batches": 5, "positions": [[1, 2]]}, keep_last=1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    for s in opt_v.state.values():
+        s["exp_avg"].zero_()
+    meta, loader_state, rng = load_checkpoint(acc, path)
+    assert meta["step"] == 5 and loader_state == {"batches": 5, "positions": [[1, 2]]}
+    assert all(torch.equal(v, weights[k]) for k, v in model.state_dict().items())
+    got = {i: s["exp_avg"] for i, s in enumerate(opt_v.state_dict()["state"].values())}
+    assert all(torch.equal(got[i], exp_avg[i]) for i in exp_avg)
+    assert set(rng) >= {"python", "numpy", "torch"}
+
+    meta_file = path / "meta.json"
+    meta_file.write_text(json.dumps({**json.loads(meta_file.read_text()), "world_size": 2}))
+    with pytest.raises(ValueError, match="written by 2 processes, resuming with 1"):
+        load_checkpoint(acc, path)
+
+
+def test_rng_round_trip_through_json() -> None:
+    random.seed(1)
+    np.random.seed(2)
+    torch.manual_seed(3)
+    torch.randn(5)
+    np.random.randn()  # leaves a cached Gaussian in the legacy state
+    state = json.loads(json.dumps(capture_rng()))
+    want = (random.random(), np.random.randn(3).tolist(), torch.randn(4).tolist())
+    random.seed(9)
+    np.random.seed(9)
+    torch.manual_seed(9)
+    restore_rng(state)
+    assert (random.random(), np.random.randn(3).tolist(), torch.randn(4).tolist()) == want
