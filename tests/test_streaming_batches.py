@@ -107,10 +107,14 @@ def test_augment_parameter_ranges_and_effects() -> None:
     grey = Image.fromarray(np.full((8, 8, 3), 100, np.uint8))
     bright = AugmentParams(box=(0, 0, 8, 8), brightness=1.1, contrast=1.0, saturation=1.0, hue=0.0, order=(0, 1, 2, 3))
     assert np.asarray(augment(grey, bright)).max() == 110
-    red = Image.fromarray(np.tile(np.array([200, 0, 0], np.uint8), (8, 8, 1)))
     hued = AugmentParams(box=(0, 0, 8, 8), brightness=1.0, contrast=1.0, saturation=1.0, hue=0.05, order=(3, 0, 1, 2))
-    h = np.asarray(augment(red, hued).convert("HSV"))[..., 0]
-    assert abs(int(h.mean()) - 13) <= 1  # 0.05 turns of PIL's 256-step hue circle
+    # A chroma rotation by 0.05 turns: HSV hue moves the same way, by about 0.05 x 256 = 13 steps
+    # (5 to 15 depending on the colour: YIQ rotation approximates the HSV shift).
+    for col in ([200, 0, 0], [0, 200, 0], [30, 60, 200], [120, 200, 50]):
+        im = Image.fromarray(np.tile(np.array(col, np.uint8), (8, 8, 1)))
+        h0 = int(np.asarray(im.convert("HSV"))[0, 0, 0])
+        h1 = int(np.asarray(augment(im, hued).convert("HSV"))[0, 0, 0])
+        assert 4 <= (h1 - h0) % 256 <= 16, col
 
 
 def test_same_seed_same_batches_other_seed_other_batches(soup: Soup) -> None:

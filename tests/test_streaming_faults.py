@@ -147,3 +147,23 @@ def test_http_soup_with_cache_matches_local_and_counts_http_errors(tmp_path: Pat
         assert loader.stats()["skipped"].get("http_error", 0) >= 1
         assert all(len(b["key"]) == 8 for b in batches)
     assert np.all([len(b["key"]) == 8 for b in local])
+
+
+def test_tar_reader_drops_partial_samples_and_checks_headers(tmp_path: Path) -> None:
+    import tarfile
+
+    from flower_data.streaming.reader import iter_tar
+
+    s = make_soup(tmp_path, [Spec(name="d", episodes=1, steps=5, shards=1)], image_size=(8, 8))
+    data = _shard(s, "d", 0).read_bytes()
+    keys = s.shard_keys["d"][0]
+    assert [x["__key__"].decode() for x in iter_tar(io.BytesIO(data))] == keys
+    cut = sample_offset(_shard(s, "d", 0), keys[3]) + 700  # inside sample 3's first member's data
+    got: list[str] = []
+    with pytest.raises(tarfile.ReadError):
+        got.extend(x["__key__"].decode() for x in iter_tar(io.BytesIO(data[:cut])))
+    assert got == keys[:3]
+    damaged = bytearray(data)
+    damaged[sample_offset(_shard(s, "d", 0), keys[2]) + 10] ^= 0xFF  # a name byte: checksum no longer matches
+    with pytest.raises(tarfile.ReadError, match="checksum"):
+        list(iter_tar(io.BytesIO(bytes(damaged))))

@@ -7,21 +7,23 @@ reason: ``bad_jpeg``, ``bad_npy``, ``bad_json``, ``bad_sample`` (any other forma
 
 Training augmentation (FLOWER's recipe, FLOWER.md): random-resized crop back to the stored size
 with scale [0.8, 1.0] and aspect ratio [0.9, 1.1], then brightness, contrast and saturation factors
-in [0.9, 1.1] and a hue shift in [-0.05, 0.05] turns, in a random order (as torchvision's
-ColorJitter). The random draws come from a generator the caller seeds, so batches are reproducible.
+in [0.9, 1.1] and a hue rotation in [-0.05, 0.05] turns, in a random order (as torchvision's
+ColorJitter), composed into one affine colour map (see :func:`colour_affine`). The random draws come from a generator the caller seeds, so batches are reproducible.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image, ImageEnhance
+from PIL import Image, ImageStat
 
 from flower_data.shards import ShardFormatError, ShardSample, decode_sample
 
@@ -52,10 +54,70 @@ def _format_reason(e: ShardFormatError) -> str:
     return "bad_sample"
 
 
+_NPY_HEADER = re.compile(r"^\{'descr': '(<f4|\|b1)', 'fortran_order': False, 'shape': \(([0-9, ]*)\), \}\s*$")
+_NPY_DTYPES = {"<f4": np.float32, "|b1": np.bool_}
+
+
+def _fast_npy(data: bytes) -> np.ndarray | None:
+    """The common case of ``np.load`` (v1.0 header, float32 or bool, C order) without its literal_eval;
+    None for anything else, which then goes through the format's own reader."""
+    if data[:8] != b"\x93NUMPY\x01\x00" or len(data) < 10:
+        return None
+    end = 10 + int.from_bytes(data[8:10], "little")
+    m = _NPY_HEADER.match(data[10:end].decode("latin1"))
+    if m is None:
+        return None
+    shape = tuple(int(x) for x in m.group(2).replace(" ", "").split(",") if x)
+    dtype = np.dtype(_NPY_DTYPES[m.group(1)])
+    if len(data) - end != dtype.itemsize * math.prod(shape):
+        return None
+    return np.frombuffer(data, dtype=dtype, offset=end).reshape(shape)
+
+
+def _fast_sample(raw: Mapping[str, Any]) -> ShardSample | None:
+    images: dict[str, bytes] = {}
+    arrays: dict[str, np.ndarray] = {}
+    meta = None
+    for member, data in raw.items():
+        if member == "__key__":
+            continue
+        if member.endswith(".jpg") and data[:3] == b"\xff\xd8\xff":
+            images[member[:-4]] = data
+        elif member in ("actions.npy", "actions_valid.npy", "proprio.npy"):
+            arr = _fast_npy(data)
+            if arr is None:
+                return None
+            arrays[member] = arr
+        elif member == "meta.json":
+            try:
+                meta = json.loads(data)
+            except ValueError:
+                return None
+            if not isinstance(meta, dict):
+                return None
+        else:
+            return None
+    if meta is None or "actions.npy" not in arrays or "actions_valid.npy" not in arrays:
+        return None
+    key = raw["__key__"]
+    return ShardSample(
+        key=key.decode() if isinstance(key, bytes) else str(key),
+        images=images,
+        actions=arrays["actions.npy"],
+        actions_valid=arrays["actions_valid.npy"],
+        proprio=arrays.get("proprio.npy"),
+        meta=meta,
+    )
+
+
 def parse_sample(raw: Mapping[str, Any]) -> ShardSample:
-    """:func:`decode_sample` with faults turned into :class:`SampleError`."""
+    """A shard sample from its raw members; faults become :class:`SampleError`.
+
+    Well-formed samples take a fast path (the same checks, as ShardSample validates itself); anything
+    unusual goes through :func:`flower_data.shards.decode_sample`, whose error names the member."""
     try:
-        return decode_sample(raw)
+        fast = _fast_sample(raw)
+        return fast if fast is not None else decode_sample(raw)
     except ShardFormatError as e:
         raise SampleError(_format_reason(e), str(e)) from e
 
@@ -116,28 +178,45 @@ def sample_augment(rng: np.random.Generator, h: int, w: int) -> AugmentParams:
     )
 
 
-def shift_hue(img: Image.Image, hue: float) -> Image.Image:
-    if hue == 0.0:
-        return img
-    hsv = np.asarray(img.convert("HSV")).copy()
-    hsv[..., 0] = (hsv[..., 0].astype(np.int16) + round(hue * 256)).astype(np.uint8)  # hue wraps around
-    return Image.fromarray(hsv, "HSV").convert("RGB")
+_LUMA = np.array([0.299, 0.587, 0.114])
+_RGB_TO_YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+_YIQ_TO_RGB = np.linalg.inv(_RGB_TO_YIQ)
+
+
+def colour_affine(p: AugmentParams, mean_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The four colour ops in ``p.order`` composed into one affine map ``x -> A x + t`` on RGB.
+
+    brightness ``b x``; contrast ``c x + (1 - c) m`` with ``m`` the mean grey of the image at that
+    point; saturation ``s x + (1 - s) grey(x)``; hue a rotation of the chroma plane (YIQ) by
+    ``2 pi h``. Composing them (no clamping in between) makes the whole jitter one Pillow matrix
+    conversion; the hue rotation approximates torchvision's HSV shift (same angle, same range).
+    """
+    a_total, t_total, mean = np.eye(3), np.zeros(3), np.asarray(mean_rgb, dtype=np.float64)
+    for op in p.order:
+        if op == 0:
+            a, t = p.brightness * np.eye(3), np.zeros(3)
+        elif op == 1:
+            m = float(_LUMA @ mean)
+            a, t = p.contrast * np.eye(3), np.full(3, (1 - p.contrast) * m)
+        elif op == 2:
+            a, t = p.saturation * np.eye(3) + (1 - p.saturation) * np.outer(np.ones(3), _LUMA), np.zeros(3)
+        else:
+            c, sn = math.cos(2 * math.pi * p.hue), math.sin(2 * math.pi * p.hue)
+            rot = np.array([[1, 0, 0], [0, c, sn], [0, -sn, c]])  # positive h turns red towards yellow, as HSV
+            a, t = _YIQ_TO_RGB @ rot @ _RGB_TO_YIQ, np.zeros(3)
+        a_total, t_total, mean = a @ a_total, a @ t_total + t, a @ mean + t
+    return a_total, t_total
 
 
 def augment(img: Image.Image, p: AugmentParams) -> Image.Image:
-    """Apply one draw; all ops are Pillow's C kernels."""
+    """Apply one draw: a crop resized back (bilinear) and one matrix colour conversion, both Pillow C code."""
     w, h = img.size
     if p.box != (0, 0, w, h):
         img = img.resize((w, h), Image.Resampling.BILINEAR, box=p.box)
-    for op in p.order:
-        if op == 0:
-            img = ImageEnhance.Brightness(img).enhance(p.brightness)
-        elif op == 1:
-            img = ImageEnhance.Contrast(img).enhance(p.contrast)
-        elif op == 2:
-            img = ImageEnhance.Color(img).enhance(p.saturation)
-        else:
-            img = shift_hue(img, p.hue)
+    a, t = colour_affine(p, np.asarray(ImageStat.Stat(img).mean))
+    if not (np.allclose(a, np.eye(3)) and np.allclose(t, 0)):
+        matrix = tuple(float(v) for row in np.concatenate([a, t[:, None]], axis=1) for v in row)
+        img = img.convert("RGB", matrix)
     return img
 
 
@@ -158,11 +237,11 @@ class Layout:
 
 
 def empty_batch(layout: Layout, batch_size: int) -> dict[str, Any]:
-    """Preallocated numpy arrays for one batch (images channel-last until :func:`finish_batch`)."""
+    """Preallocated numpy arrays for one batch (images [B, 3, h, w])."""
     h, w = layout.image_size
     b = batch_size
     return {
-        "images": {v: np.zeros((b, h, w, 3), np.uint8) for v in layout.views},
+        "images": {v: np.zeros((b, 3, h, w), np.uint8) for v in layout.views},
         "image_mask": {v: np.zeros(b, np.bool_) for v in layout.views},
         "language": [""] * b,
         "prompt": [""] * b,
@@ -215,7 +294,7 @@ def fill_row(
                 img = augment(img, sample_augment(rng, img.height, img.width))
             images[v] = img
     for v, img in images.items():
-        batch["images"][v][j] = np.asarray(img)
+        batch["images"][v][j] = np.asarray(img).transpose(2, 0, 1)  # per image: cache-friendly
         batch["image_mask"][v][j] = True
     instruction = str(s.meta.get("language", ""))
     batch["language"][j] = instruction
@@ -233,12 +312,10 @@ def fill_row(
 
 
 def finish_batch(batch: dict[str, Any]) -> dict[str, Any]:
-    """numpy -> torch, images to [B, 3, h, w]."""
+    """numpy -> torch (no copies)."""
     out: dict[str, Any] = {}
     for k, v in batch.items():
-        if k == "images":
-            out[k] = {view: torch.from_numpy(a).permute(0, 3, 1, 2).contiguous() for view, a in v.items()}
-        elif k == "image_mask":
+        if k in ("images", "image_mask"):
             out[k] = {view: torch.from_numpy(a) for view, a in v.items()}
         elif isinstance(v, np.ndarray):
             out[k] = torch.from_numpy(v)

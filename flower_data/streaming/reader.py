@@ -28,7 +28,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from webdataset.gopen import Pipe
 
@@ -71,28 +71,110 @@ def _curl(url: str) -> IO[bytes]:
     return Pipe(["curl", "--connect-timeout", "10", "-f", "-s", "-L", url], mode="rb", ignore_status=[141, 23])
 
 
+_ZERO_BLOCK = b"\0" * 512
+
+
+def _read_exact(stream: IO[bytes], n: int) -> bytes:
+    data = stream.read(n)
+    if len(data) == n or not data:
+        return data
+    parts = [data]
+    got = len(data)
+    while got < n:  # pipes return short reads
+        more = stream.read(n - got)
+        if not more:
+            break
+        parts.append(more)
+        got += len(more)
+    return b"".join(parts)
+
+
+def _read_member(stream: IO[bytes], size: int) -> bytes:
+    data = _read_exact(stream, size)
+    if len(data) < size:
+        raise tarfile.ReadError(f"tar member ends after {len(data)} of {size} bytes")
+    if size % 512:
+        _read_exact(stream, 512 - size % 512)
+    return data
+
+
+def _header_field(block: bytes, a: int, b: int) -> bytes:
+    return block[a:b].split(b"\0", 1)[0]
+
+
 def iter_tar(stream: IO[bytes]) -> Iterator[RawSample]:
-    """Samples of a WebDataset tar in file order; a partial sample at a damaged end is dropped."""
-    with tarfile.open(fileobj=stream, mode="r|") as tf:
-        current: RawSample | None = None
-        for info in tf:
-            if not info.isfile():
-                continue
-            base = info.name.rsplit("/", 1)[-1]
-            key, _, member = base.partition(".")
-            f = tf.extractfile(info)
-            assert f is not None
-            data = f.read()
-            if len(data) != info.size:
-                raise tarfile.ReadError(f"member {info.name} ends after {len(data)} of {info.size} bytes")
-            if current is not None and current["__key__"] != key.encode():
+    """Samples of a WebDataset tar in file order (members grouped by the key before the first dot).
+
+    A small USTAR reader (regular files, GNU long names and pax ``path`` records), several times
+    faster than ``tarfile`` on many small members. A damaged header (checksum), a member that ends
+    early or a cut archive raise :class:`tarfile.ReadError`. The sample in hand at the damage is
+    yielded first only when it is known complete: the next sample's header was read, or it has
+    every member the shard's previous sample had.
+    """
+    state: dict[str, Any] = {"current": None, "members": None}
+    try:
+        yield from _iter_tar(stream, state)
+    except tarfile.ReadError:
+        cur, members = state["current"], state["members"]
+        if cur is not None and members is not None and set(cur) >= members:
+            yield cur
+        raise
+
+
+def _iter_tar(stream: IO[bytes], state: dict[str, Any]) -> Iterator[RawSample]:
+    current: RawSample | None = None
+    current_key = b""
+    long_name: bytes | None = None
+    while True:
+        block = _read_exact(stream, 512)
+        if not block:
+            # A tar ends with zero blocks; plain EOF means it was cut, and the group in hand may be partial.
+            raise tarfile.ReadError("tar ends without its end-of-archive blocks")
+        if block == _ZERO_BLOCK:
+            break
+        if len(block) < 512:
+            # When the cut header still names a new sample, the one in hand is complete.
+            cut_key = _header_field(block, 0, 100).rsplit(b"/", 1)[-1].partition(b".")[0] if len(block) >= 100 else b""
+            if current is not None and cut_key and cut_key != current_key:
+                state["current"] = None
                 yield current
-                current = None
-            if current is None:
-                current = {"__key__": key.encode()}
-            current[member] = data
-        if current is not None:
-            yield current
+            raise tarfile.ReadError(f"tar header cut after {len(block)} bytes")
+        stored = _header_field(block, 148, 156).strip()
+        if not stored or int(stored, 8) != sum(block[:148]) + 256 + sum(block[156:]):
+            raise tarfile.ReadError("tar header checksum mismatch")
+        size = int(_header_field(block, 124, 136).strip() or b"0", 8)
+        kind = block[156:157]
+        if kind in (b"L", b"x"):  # GNU long name / pax header of the next member
+            meta = _read_member(stream, size)
+            if kind == b"L":
+                long_name = meta.rstrip(b"\0")
+            for rec in meta.split(b"\n") if kind == b"x" else ():
+                if b" path=" in rec:
+                    long_name = rec.split(b" path=", 1)[1]
+            continue
+        if kind not in (b"0", b"\0"):  # directories, links, global headers: not sample members
+            _read_member(stream, size)
+            long_name = None
+            continue
+        if long_name is not None:
+            name, long_name = long_name, None
+        else:
+            name = _header_field(block, 0, 100)
+            prefix = _header_field(block, 345, 500) if block[257:262] == b"ustar" else b""
+            if prefix:
+                name = prefix + b"/" + name
+        key, _, member = name.rsplit(b"/", 1)[-1].partition(b".")
+        if current is not None and key != current_key:
+            state["current"], state["members"] = None, set(current)
+            yield current  # complete: the next sample's header is here
+            current = None
+        data = _read_member(stream, size)
+        if current is None:
+            current, current_key = {"__key__": key}, key
+            state["current"] = current
+        current[member.decode()] = data
+    if current is not None:
+        yield current
 
 
 class ShardCache:
