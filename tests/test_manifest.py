@@ -190,3 +190,53 @@ def test_check_command(tmp_path, capsys):
     bad = _write(tmp_path, _doc(_entry(weight=-1)))
     assert main(["check", str(bad)]) == 1
     assert "field 'weight'" in capsys.readouterr().err
+
+
+def test_source_lacks_mapped_keys(tmp_path):
+    import factories
+
+    store = factories.write_kitchen(tmp_path, episodes=2)
+    good = _entry(source={"format": "zarr", "path": str(store)}, proprio="joint_state", standardize="kitchen")
+    m = load_manifest(_write(tmp_path, _doc(good)), env={})
+    assert check_sources(m) == []
+    cases = [
+        (
+            {"images": {"primary": "image_top", "wrist": "image_wrist"}},
+            "field 'images.wrist'",
+            "image view 'image_wrist'",
+        ),
+        ({"proprio": "joint_velocity"}, "field 'proprio'", "key 'joint_velocity'"),
+        ({"language": "instruction"}, "field 'language'", "key 'instruction'"),
+        ({"standardize": None, "action": "actions"}, "field 'action'", "key 'actions'"),
+    ]
+    for over, field, what in cases:
+        m = load_manifest(_write(tmp_path, _doc({**good, **over})), env={})
+        with pytest.raises(ManifestError) as err:
+            check_sources(m)
+        msg = str(err.value)
+        assert "dataset 'arm_a'" in msg and field in msg and what in msg, msg
+
+
+@pytest.mark.slow
+def test_check_command_on_the_twins_as_a_user_types_it(tmp_path):
+    import subprocess
+    import sys
+
+    import factories
+
+    factories.write_twins(tmp_path, episodes=2)
+    root = Path(__file__).resolve().parents[1]
+    manifests = [str(root / "manifests" / n) for n in ("flower_soup.yaml", "demo.yaml", "libero_raw_hdf5.yaml")]
+    cmd = [sys.executable, "-m", "flower_data.manifest", "check", *manifests, "--data-root", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=300)
+    assert done.returncode == 0, done.stderr
+    totals = [line.split() for line in done.stdout.splitlines() if line.startswith("total")]
+    assert totals == [["total", "1.0000"]] * 3
+    assert "OXE_ROOT not set" in done.stdout
+    # Remove one twin: the demo manifest now fails naming the dataset and the field.
+    import shutil
+
+    shutil.rmtree(tmp_path / "dobbe")
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=300)
+    assert done.returncode == 1
+    assert "dataset 'dobbe': field 'source.path': missing path" in done.stderr
