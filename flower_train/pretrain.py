@@ -230,16 +230,24 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
         dataset_names=dataset_names,
     )
     skip = model.no_weight_decay_names()
+    model.to(acc.device)
     opt_flow, opt_vlm = build_optimizers(
-        model.named_flow_parameters(), model.named_vlm_parameters(), lambda n, p: n in skip, optim, max_steps
+        model.named_flow_parameters(),
+        model.named_vlm_parameters(),
+        lambda n, p: n in skip,
+        optim,
+        max_steps,
+        fused=acc.device.type == "cuda",
     )
     flow_params, vlm_params = model.flow_parameters(), model.vlm_parameters()
     model, opt_flow, opt_vlm = acc.prepare(model, opt_flow, opt_vlm)
     ema = EMA(acc.unwrap_model(model), optim.ema_decay) if optim.ema_decay is not None else None
     set_seed(run.seed, device_specific=True)  # distinct flow noise and dropout per rank
 
+    dev = acc.device
     loader_kwargs: dict[str, Any] = {"batch_size": run.batch_size, "rank": rank, "world_size": world}
     loader_kwargs |= {"num_workers": run.num_workers, "seed": run.seed, "train": True, "cache_dir": run.cache_dir}
+    loader_kwargs["pin_memory"] = dev.type == "cuda"
     if run.shuffle_buffer is not None:
         loader_kwargs["shuffle_buffer"] = run.shuffle_buffer
     loader = make_loader(soup, views=cfg.model.image_views, **loader_kwargs)
@@ -275,7 +283,6 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
     model.train()
     n_ds, n_sp = len(dataset_names), len(space_names)
-    dev = acc.device
     clip_flow = optim.flow.grad_clip if optim.flow.grad_clip is not None else math.inf
     clip_vlm = optim.vlm.grad_clip if optim.vlm.grad_clip is not None else math.inf
 

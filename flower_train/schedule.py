@@ -90,13 +90,15 @@ def build_optimizers(
     no_decay: NoDecay,
     optim: OptimConfig,
     max_steps: int,
+    *,
+    fused: bool = False,
 ) -> tuple[torch.optim.AdamW, torch.optim.AdamW]:
     """The Flow Transformer side's and the VLM side's AdamW, at their step-0 learning rates.
 
     `flow_named`/`vlm_named` are (qualified name, parameter) pairs of the two disjoint sides; frozen
     parameters are left out. The flow side exempts what `no_decay(name, param)` says (biases, norms,
     AdaLN, embeddings); the VLM side decays everything with its own weight decay, passed explicitly,
-    unless `optim.no_decay_on_vlm`.
+    unless `optim.no_decay_on_vlm`. `fused` selects AdamW's fused kernel (for CUDA parameters).
     """
     flow_named, vlm_named = list(flow_named), list(vlm_named)
     flow_ids = {id(p) for _, p in flow_named}
@@ -109,7 +111,12 @@ def build_optimizers(
         if not groups:
             raise ValueError(f"the {which} side has no trainable parameters; nothing for its optimiser to update")
         return torch.optim.AdamW(
-            groups, lr=lr_at(0, side, max_steps), betas=side.betas, eps=side.eps, weight_decay=side.weight_decay
+            groups,
+            lr=lr_at(0, side, max_steps),
+            betas=side.betas,
+            eps=side.eps,
+            weight_decay=side.weight_decay,
+            fused=fused or None,
         )
 
     return (

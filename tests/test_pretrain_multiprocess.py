@@ -8,6 +8,7 @@ import sys
 
 import pytest
 from pretrain_helpers import REPO, env, finish, losses, multi, pretrain_args, records, run, small_soup, start
+from safetensors.torch import load_file
 
 from flower_train.checkpoint import list_checkpoints
 from flower_train.schedule import lr_at
@@ -16,6 +17,7 @@ from flower_train.train_config import apply_overrides, train_preset
 # Fixed schedule length, so that a 4-step run continued to 8 steps follows the 8-step run's learning rates.
 EXTRA = ["--set", "optim.grad_accum=2", "--set", "run.debug_keys=true", "--set", "run.save_every=100"]
 EXTRA += ["--set", "optim.flow.schedule.total_steps=8", "--set", "optim.vlm.schedule.total_steps=8"]
+EXTRA += ["--set", "optim.ema_decay=0.9"]  # the EMA travels through the checkpoint too
 
 
 def _keys(run_dir, rank: int) -> list[dict]:
@@ -65,6 +67,10 @@ def test_two_processes_train_checkpoint_and_resume(tmp_path) -> None:
     assert got == want
     for rank in (0, 1):
         assert [r["keys"] for r in _keys(half, rank)] == [r["keys"] for r in _keys(full, rank)]
+    # The exported (EMA) weights agree too.
+    a, b = load_file(str(full / "final/model.safetensors")), load_file(str(half / "final/model.safetensors"))
+    assert a.keys() == b.keys() and all(a[k].equal(b[k]) for k in a)
+    assert json.loads((half / "final/training.json").read_text())["ema"] is True
 
 
 @pytest.mark.slow

@@ -1,0 +1,29 @@
+"""The optional EMA of the weights: the update rule and the swap used for export."""
+
+from __future__ import annotations
+
+import torch
+
+from flower_train.pretrain import EMA
+
+
+def test_ema_update_and_swap() -> None:
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    model.bias.requires_grad_(False)  # frozen parameters are not averaged
+    w0 = model.weight.detach().clone()
+    ema = EMA(model, decay=0.9)
+    assert set(ema.shadow) == {"weight"}
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    ema.update()
+    torch.testing.assert_close(ema.shadow["weight"], 0.9 * w0 + 0.1 * (w0 + 1.0), rtol=0, atol=1e-7)
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    ema.update()
+    want = 0.9 * (0.9 * w0 + 0.1 * (w0 + 1.0)) + 0.1 * (w0 + 2.0)
+    torch.testing.assert_close(ema.shadow["weight"], want, rtol=0, atol=1e-6)
+    live = model.weight.detach().clone()
+    with ema.swapped_in():
+        torch.testing.assert_close(model.weight.detach(), want, rtol=0, atol=1e-6)
+    assert torch.equal(model.weight.detach(), live)
