@@ -16,6 +16,7 @@ report: docs/build_soup.md.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         manifest = load_manifest(args.manifest, data_root=args.data_root)
         check_sources(manifest)
         options = BuildOptions(
-            output=args.output,
+            output=os.path.abspath(args.output),  # printed in full: under a job, cwd is a temporary copy
             shard_size=args.shard_size,
             max_episodes_per_task=args.max_episodes_per_task,
             seed=manifest.seed if args.seed is None else args.seed,

@@ -79,10 +79,12 @@ def job_soup(twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     gcs, dash = _free_port(), _free_port()
     temp = tempfile.mkdtemp(prefix="rayt", dir="/tmp")  # short: Ray's socket paths have a length limit
     head = subprocess.Popen(
-        [str(BIN / "ray"), "start", "--head", "--block", "--port", str(gcs), "--node-ip-address=127.0.0.1"]
-        + ["--dashboard-host=127.0.0.1", "--dashboard-port", str(dash), "--num-cpus", "2", "--temp-dir", temp]
-        + ["--ray-client-server-port", str(_free_port()), "--dashboard-agent-listen-port", str(_free_port())]
-        + ["--disable-usage-stats"],
+        [
+            *(str(BIN / "ray"), "start", "--head", "--block", "--port", str(gcs), "--node-ip-address=127.0.0.1"),
+            *("--dashboard-host=127.0.0.1", "--dashboard-port", str(dash), "--num-cpus", "2", "--temp-dir", temp),
+            *("--ray-client-server-port", str(_free_port()), "--dashboard-agent-listen-port", str(_free_port())),
+            "--disable-usage-stats",
+        ],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
@@ -93,7 +95,8 @@ def job_soup(twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
         deadline = time.time() + 120
         while True:
             try:
-                urllib.request.urlopen(f"{url}/api/version", timeout=2).close()
+                req = urllib.request.Request(f"{url}/api/version", headers={"Authorization": f"Bearer {token}"})
+                urllib.request.urlopen(req, timeout=2).close()
                 break
             except OSError:
                 if time.time() > deadline or head.poll() is not None:
@@ -132,7 +135,10 @@ def _reference(twins: Path) -> dict[str, dict[int, object]]:
         space = manifest.action_spaces[d.action_space]
         eps: dict[int, object] = {}
         for i, twin in enumerate(synth.generate(d.name, EPISODES, 0)):
-            raw = RawEpisode(dataset=d.name, index=i, episode_id=twin.key, steps=twin.steps, metadata=twin.metadata)
+            steps = dict(twin.steps)
+            if d.source.format == "zarr":  # the zarr reader repeats the episode's meta/language per step
+                steps["language_instruction"] = np.array([twin.metadata["language"]] * twin.length)
+            raw = RawEpisode(dataset=d.name, index=i, episode_id=twin.key, steps=steps, metadata=twin.metadata)
             try:
                 eps[i] = standardize(raw, d, space)
             except EpisodeError as e:
@@ -211,14 +217,9 @@ def test_ray_job_submit_builds_the_demo_soup(job_soup: Path, twins: Path) -> Non
 
 
 def _build_cmd(twins: Path, out: Path) -> list[str]:
-    return [sys.executable, "pipelines/build_soup.py", "--manifest", str(MANIFEST), "--data-root", str(twins)] + [
-        "--output",
-        str(out),
-        "--address",
-        "local",
-        "--num-cpus",
-        "2",
-        *BUILD_ARGS,
+    return [
+        *(sys.executable, "pipelines/build_soup.py", "--manifest", str(MANIFEST), "--data-root", str(twins)),
+        *("--output", str(out), "--address", "local", "--num-cpus", "2", *BUILD_ARGS),
     ]
 
 
