@@ -236,25 +236,85 @@ class Layout:
     """Pmax over the soup's datasets (0 when none has proprio)."""
 
 
-def empty_batch(layout: Layout, batch_size: int) -> dict[str, Any]:
-    """Preallocated numpy arrays for one batch (images [B, 3, h, w])."""
+#: The batch dict's keys, in order (DESIGN.md batch contract).
+BATCH_KEYS = (
+    "images",
+    "image_mask",
+    "language",
+    "prompt",
+    "actions",
+    "action_dim_mask",
+    "actions_valid",
+    "action_space",
+    "dataset",
+    "control_hz",
+    "proprio",
+    "proprio_mask",
+    "key",
+)
+_ALIGN = 64  # every array of a batch starts on a cache line inside the one buffer
+
+
+def _batch_specs(layout: Layout, b: int) -> list[tuple[str, str | None, tuple[int, ...], torch.dtype]]:
     h, w = layout.image_size
+    specs: list[tuple[str, str | None, tuple[int, ...], torch.dtype]] = []
+    for v in layout.views:
+        specs.append(("images", v, (b, 3, h, w), torch.uint8))
+        specs.append(("image_mask", v, (b,), torch.bool))
+    specs += [
+        ("actions", None, (b, layout.horizon, layout.max_action_dim), torch.float32),
+        ("action_dim_mask", None, (b, layout.max_action_dim), torch.bool),
+        ("actions_valid", None, (b, layout.horizon), torch.bool),
+        ("action_space", None, (b,), torch.int64),
+        ("dataset", None, (b,), torch.int64),
+        ("control_hz", None, (b,), torch.float32),
+        ("proprio", None, (b, layout.max_proprio_dim), torch.float32),
+        ("proprio_mask", None, (b, layout.max_proprio_dim), torch.bool),
+    ]
+    return specs
+
+
+def _storage(nbytes: int, shared: bool) -> torch.Tensor:
+    if shared:
+        try:
+            # Straight into shared memory: sending the batch to the main process then copies nothing.
+            return torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(nbytes))
+        except (AttributeError, RuntimeError):  # private API gone: share_memory_ at pickling copies once
+            pass
+    return torch.empty(nbytes, dtype=torch.uint8)
+
+
+def empty_batch(layout: Layout, batch_size: int, *, shared: bool = False) -> dict[str, Any]:
+    """One batch to fill: numpy views (images [B, 3, h, w]) of a single torch buffer.
+
+    All arrays of a batch live in one storage, so handing the batch from a worker process to the
+    main process passes one shared-memory file instead of one per array (each costs a round trip to
+    the worker's fd server: it was a quarter of the main process's time per batch). ``shared``
+    allocates it in shared memory directly (in a DataLoader worker). Everything but the images is
+    zeroed; :func:`fill_row` writes every image row whole (zeros for a missing view)."""
+    specs = _batch_specs(layout, batch_size)
+    offsets, total = [], 0
+    for _, _, shape, dtype in specs:
+        offsets.append(total)
+        nbytes = math.prod(shape) * dtype.itemsize
+        total += -(-nbytes // _ALIGN) * _ALIGN
+    buf = _storage(max(total, 1), shared)
+    tensors: dict[str, Any] = {"images": {}, "image_mask": {}}
+    for off, (key, view, shape, dtype) in zip(offsets, specs, strict=True):
+        n = math.prod(shape) * dtype.itemsize
+        t = buf[off : off + n].view(dtype).view(shape)
+        if key != "images":
+            t.zero_()
+        if view is None:
+            tensors[key] = t
+        else:
+            tensors[key][view] = t
     b = batch_size
-    return {
-        "images": {v: np.zeros((b, 3, h, w), np.uint8) for v in layout.views},
-        "image_mask": {v: np.zeros(b, np.bool_) for v in layout.views},
-        "language": [""] * b,
-        "prompt": [""] * b,
-        "actions": np.zeros((b, layout.horizon, layout.max_action_dim), np.float32),
-        "action_dim_mask": np.zeros((b, layout.max_action_dim), np.bool_),
-        "actions_valid": np.zeros((b, layout.horizon), np.bool_),
-        "action_space": np.zeros(b, np.int64),
-        "dataset": np.zeros(b, np.int64),
-        "control_hz": np.zeros(b, np.float32),
-        "proprio": np.zeros((b, layout.max_proprio_dim), np.float32),
-        "proprio_mask": np.zeros((b, layout.max_proprio_dim), np.bool_),
-        "key": [""] * b,
+    arrays: dict[str, Any] = {
+        k: ({v: t.numpy() for v, t in x.items()} if isinstance(x, dict) else x.numpy()) for k, x in tensors.items()
     }
+    arrays.update({"language": [""] * b, "prompt": [""] * b, "key": [""] * b, "_tensors": tensors})
+    return arrays
 
 
 def prompt(robot_type: str, action_space: str, instruction: str) -> str:
@@ -286,16 +346,21 @@ def fill_row(
         )
     if s.proprio is not None and s.proprio.shape != (proprio_dim,):
         raise SampleError("wrong_shape", f"{where}: proprio {list(s.proprio.shape)}, expected [{proprio_dim}]")
-    images = {}
+    images: dict[str, Image.Image] = {}
     for v in layout.views:
         if v in s.images:
             img = decode_jpeg(s.images[v], layout.image_size, where=f"{where} view {v}")
             if rng is not None:
                 img = augment(img, sample_augment(rng, img.height, img.width))
             images[v] = img
-    for v, img in images.items():
-        batch["images"][v][j] = np.asarray(img).transpose(2, 0, 1)  # per image: cache-friendly
-        batch["image_mask"][v][j] = True
+    for v in layout.views:
+        got = images.get(v)
+        if got is None:
+            batch["images"][v][j] = 0  # the buffer is not zeroed (see empty_batch)
+            batch["image_mask"][v][j] = False
+        else:
+            batch["images"][v][j] = np.asarray(got).transpose(2, 0, 1)  # per image: cache-friendly
+            batch["image_mask"][v][j] = True
     instruction = str(s.meta.get("language", ""))
     batch["language"][j] = instruction
     batch["prompt"][j] = prompt(robot_type, action_space, instruction)
@@ -312,16 +377,9 @@ def fill_row(
 
 
 def finish_batch(batch: dict[str, Any]) -> dict[str, Any]:
-    """numpy -> torch (no copies)."""
-    out: dict[str, Any] = {}
-    for k, v in batch.items():
-        if k in ("images", "image_mask"):
-            out[k] = {view: torch.from_numpy(a) for view, a in v.items()}
-        elif isinstance(v, np.ndarray):
-            out[k] = torch.from_numpy(v)
-        else:
-            out[k] = v
-    return out
+    """The torch batch: views of the batch's one buffer (no copies) and the string lists."""
+    t = batch["_tensors"]
+    return {k: t[k] if k in t else batch[k] for k in BATCH_KEYS}
 
 
 def views_of(names: Sequence[str]) -> tuple[str, ...]:

@@ -184,9 +184,10 @@ class SoupStream(torch.utils.data.IterableDataset):
         weights = [ds.weight for ds in soup.datasets]
         space_index = [soup.action_space_index(ds.action_space) for ds in soup.datasets]
         faults = dict(self.faults[logical])
+        shared = torch.utils.data.get_worker_info() is not None  # batches go to the main process
         b = first
         while True:
-            arr = empty_batch(layout, cfg.batch_size)
+            arr = empty_batch(layout, cfg.batch_size, shared=shared)
             for j, d in enumerate(
                 batch_choices(weights, seed=cfg.seed, rank=cfg.rank, batch=b, batch_size=cfg.batch_size)
             ):
