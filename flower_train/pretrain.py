@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -201,6 +202,13 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
     rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
     run, optim = cfg.run, cfg.optim
     max_steps = run.max_steps
+
+    soup = load_soup(soup_path)
+    if soup.chunk_length != cfg.model.chunk_length:
+        # The soup fixes H; the exported model must sample chunks of the length it was trained on.
+        if main:
+            print(f"pretrain: model.chunk_length {cfg.model.chunk_length} -> {soup.chunk_length} (the soup's)")
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, chunk_length=soup.chunk_length))
     cfg_dict = to_dict(cfg)
 
     ckpt = resolve_resume(resume, run_dir)
@@ -212,13 +220,6 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
         record = {"preset": preset, "soup": soup_path, "world_size": world, **cfg_dict}
         write_json_atomic(run_dir / "config.json", record)
 
-    soup = load_soup(soup_path)
-    if soup.chunk_length != cfg.model.chunk_length:
-        warnings.warn(
-            f"soup chunk_length {soup.chunk_length} != model.chunk_length {cfg.model.chunk_length}; training uses "
-            f"the soup's chunks, sample() defaults to the model's",
-            stacklevel=2,
-        )
     dataset_names = [d.name for d in soup.datasets]
     space_names = [s.name for s in soup.action_spaces]
 
