@@ -20,7 +20,9 @@ STEPS = 40
 def test_kill_and_resume_gives_identical_losses(tmp_path, workers: int) -> None:
     soup = small_soup(tmp_path / "soup")
     ref_dir, cut_dir = tmp_path / "ref", tmp_path / "cut"
-    ref = start(single(pretrain_args(soup, ref_dir, steps=STEPS, workers=workers)), tmp_path / "ref.log")
+    tensorboard = ["--set", "run.tensorboard=true"] if workers == 0 else []  # once is enough
+    ref_args = pretrain_args(soup, ref_dir, steps=STEPS, workers=workers, extra=tensorboard)
+    ref = start(single(ref_args), tmp_path / "ref.log")
     cut = start(single(pretrain_args(soup, cut_dir, steps=STEPS, workers=workers)), tmp_path / "cut.log")
     try:
         seen = wait_for_step(cut, cut_dir, 22, tmp_path / "cut.log")
@@ -51,3 +53,5 @@ def test_kill_and_resume_gives_identical_losses(tmp_path, workers: int) -> None:
     assert [s["name"] for s in exported["action_spaces"]] == ["eef_delta", "joint_pos"]
     assert set(exported["statistics"]) == {"alpha", "beta"}
     assert (cut_dir / "plots/training.png").stat().st_size > 0
+    if tensorboard:
+        assert list((ref_dir / "tensorboard").glob("events.out.tfevents.*"))
