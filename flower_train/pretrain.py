@@ -33,6 +33,7 @@ from typing import Any
 import torch
 
 from flower_train.checkpoint import (
+    list_checkpoints,
     load_checkpoint,
     load_ema,
     resolve_resume,
@@ -212,6 +213,8 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
     cfg_dict = to_dict(cfg)
 
     ckpt = resolve_resume(resume, run_dir)
+    if resume is None and ((run_dir / "metrics.jsonl").exists() or list_checkpoints(run_dir)):
+        raise ConfigError(f"{run_dir} already holds a run; continue it with --resume auto or pick a new --output")
     if ckpt is not None:
         _check_resume_config(
             run_dir, cfg_dict, optim.flow.schedule.total_steps is None or optim.vlm.schedule.total_steps is None
@@ -263,8 +266,8 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
             if saved is None:
                 raise ValueError(f"{ckpt}: EMA is on but the checkpoint has no ema.safetensors")
             ema.shadow = {n: saved[n].to(acc.device) for n in ema.shadow}
-        if main:
-            truncate_metrics(run_dir, step)
+    if resume is not None and main:  # drop what a killed run logged after its last checkpoint (all of it if none)
+        truncate_metrics(run_dir, step)
     keys_file = None
     if run.debug_keys:
         (run_dir / "debug").mkdir(exist_ok=True)
@@ -409,10 +412,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         cfg = resolve_config(args)
+        summary = train(cfg, preset=args.preset, soup_path=args.soup, run_dir=Path(args.output), resume=args.resume)
     except ConfigError as e:
         print(f"pretrain: {e}", file=sys.stderr)
         return 2
-    summary = train(cfg, preset=args.preset, soup_path=args.soup, run_dir=Path(args.output), resume=args.resume)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(summary))
     return 0

@@ -9,6 +9,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from pretrain_helpers import small_soup
 
 from flower_train.checkpoint import (
     capture_rng,
@@ -117,3 +118,15 @@ def test_rng_round_trip_through_json() -> None:
     torch.manual_seed(9)
     restore_rng(state)
     assert (random.random(), np.random.randn(3).tolist(), torch.randn(4).tolist()) == want
+
+
+def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path, capsys) -> None:
+    from flower_train.pretrain import main
+
+    soup = small_soup(tmp_path / "soup")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
+    args = ["--preset", "debug", "--soup", str(soup), "--output", str(run_dir), "--set", "run.tensorboard=false"]
+    assert main(args) == 2
+    assert "already holds a run; continue it with --resume auto" in capsys.readouterr().err
