@@ -138,6 +138,20 @@ def decode_jpeg(data: bytes, size: tuple[int, int], *, where: str) -> Image.Imag
     return img
 
 
+def to_chw(img: Image.Image, out: np.ndarray) -> None:
+    """Write an RGB image into ``out`` (uint8 [3, h, w]).
+
+    Pillow keeps RGB as 4-byte RGBX pixels: exporting them as they are is a plain copy (RGB export
+    packs every pixel), and as little-endian 32-bit words the channels are the low three bytes, so
+    three shift-and-truncate copies make the planes. 35% cheaper than ``np.asarray(img)`` and a
+    strided transpose (59 vs 90 us per 224x224 image)."""
+    h, w = out.shape[1:]
+    px = np.frombuffer(img.tobytes("raw", "RGBX"), dtype="<u4").reshape(h, w)
+    out[0] = px  # assignment to uint8 keeps the low byte
+    out[1] = px >> 8
+    out[2] = px >> 16
+
+
 @dataclass(frozen=True, kw_only=True)
 class AugmentParams:
     """One draw of the training augmentation for one image."""
@@ -359,7 +373,7 @@ def fill_row(
             batch["images"][v][j] = 0  # the buffer is not zeroed (see empty_batch)
             batch["image_mask"][v][j] = False
         else:
-            batch["images"][v][j] = np.asarray(got).transpose(2, 0, 1)  # per image: cache-friendly
+            to_chw(got, batch["images"][v][j])
             batch["image_mask"][v][j] = True
     instruction = str(s.meta.get("language", ""))
     batch["language"][j] = instruction
