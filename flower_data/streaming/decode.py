@@ -58,17 +58,30 @@ _NPY_HEADER = re.compile(r"^\{'descr': '(<f4|\|b1)', 'fortran_order': False, 'sh
 _NPY_DTYPES = {"<f4": np.float32, "|b1": np.bool_}
 
 
+_npy_headers: dict[bytes, tuple[np.dtype, tuple[int, ...]] | None] = {}  # header -> dtype, shape (None: not plain)
+
+
 def _fast_npy(data: bytes) -> np.ndarray | None:
     """The common case of ``np.load`` (v1.0 header, float32 or bool, C order) without its literal_eval;
-    None for anything else, which then goes through the format's own reader."""
+    None for anything else, which then goes through the format's own reader. A dataset's arrays
+    share a handful of headers, so each distinct header is parsed once."""
     if data[:8] != b"\x93NUMPY\x01\x00" or len(data) < 10:
         return None
     end = 10 + int.from_bytes(data[8:10], "little")
-    m = _NPY_HEADER.match(data[10:end].decode("latin1"))
-    if m is None:
+    header = data[10:end]
+    if header in _npy_headers:
+        parsed = _npy_headers[header]
+    else:
+        m = _NPY_HEADER.match(header.decode("latin1"))
+        parsed = None
+        if m is not None:
+            shape = tuple(int(x) for x in m.group(2).replace(" ", "").split(",") if x)
+            parsed = np.dtype(_NPY_DTYPES[m.group(1)]), shape
+        if len(_npy_headers) < 256:  # bounded: damaged data must not grow it without limit
+            _npy_headers[header] = parsed
+    if parsed is None:
         return None
-    shape = tuple(int(x) for x in m.group(2).replace(" ", "").split(",") if x)
-    dtype = np.dtype(_NPY_DTYPES[m.group(1)])
+    dtype, shape = parsed
     if len(data) - end != dtype.itemsize * math.prod(shape):
         return None
     return np.frombuffer(data, dtype=dtype, offset=end).reshape(shape)

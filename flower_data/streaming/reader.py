@@ -25,6 +25,7 @@ import os
 import tarfile
 import time
 import uuid
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,26 +91,46 @@ def _read_exact(stream: IO[bytes], n: int) -> bytes:
 
 
 def _read_member(stream: IO[bytes], size: int) -> bytes:
-    data = _read_exact(stream, size)
+    pad = -size % 512
+    data = _read_exact(stream, size + pad)  # one read with the padding (a cut padding is found at the next header)
     if len(data) < size:
         raise tarfile.ReadError(f"tar member ends after {len(data)} of {size} bytes")
-    if size % 512:
-        _read_exact(stream, 512 - size % 512)
-    return data
+    return data[:size] if pad else data
 
 
 def _header_field(block: bytes, a: int, b: int) -> bytes:
     return block[a:b].split(b"\0", 1)[0]
 
 
+def _header_sum(block: bytes) -> int:
+    """The tar checksum of a header: the unsigned sum of its bytes, the checksum field counted as spaces.
+
+    zlib's Adler-32 starts with ``A = 1 + sum(bytes) mod 65521``, which is the exact sum for runs
+    of at most 256 bytes (256 * 255 < 65521); three C calls cost a fifth of ``sum()`` over the
+    block, which was a third of the reader's time (ten headers per sample)."""
+    return (
+        (zlib.adler32(block[:148]) & 0xFFFF)
+        + (zlib.adler32(block[156:356]) & 0xFFFF)
+        + (zlib.adler32(block[356:512]) & 0xFFFF)
+        - 3
+        + 8 * 32
+    )
+
+
 def iter_tar(stream: IO[bytes]) -> Iterator[RawSample]:
     """Samples of a WebDataset tar in file order (members grouped by the key before the first dot).
 
-    A small USTAR reader (regular files, GNU long names and pax ``path`` records), several times
-    faster than ``tarfile`` on many small members. A damaged header (checksum), a member that ends
-    early or a cut archive raise :class:`tarfile.ReadError`. The sample in hand at the damage is
-    yielded first only when it is known complete: the next sample's header was read, or it has
-    every member the shard's previous sample had.
+    A small USTAR reader (regular files, GNU long names and pax ``path`` records), written by hand
+    because the field's readers all go through ``tarfile``: webdataset's ``tar_file_iterator`` +
+    ``group_by_keys`` take 280 us of CPU per sample on the build job's shards (ten members with
+    their pax headers each), this reader 29 us; swapped into the loader, webdataset's iteration
+    raised the whole per-sample cost from 421 to 673 us (1.6x; benchmarks/RESULTS.md, Loader).
+    It also knows, at damage, whether the sample in hand is complete (``group_by_keys`` cannot).
+
+    A damaged header (checksum), a member that ends early or a cut archive raise
+    :class:`tarfile.ReadError`. The sample in hand at the damage is yielded first only when it is
+    known complete: the next sample's header was read, or it has every member the shard's previous
+    sample had.
     """
     state: dict[str, Any] = {"current": None, "members": None}
     try:
@@ -140,7 +161,7 @@ def _iter_tar(stream: IO[bytes], state: dict[str, Any]) -> Iterator[RawSample]:
                 yield current
             raise tarfile.ReadError(f"tar header cut after {len(block)} bytes")
         stored = _header_field(block, 148, 156).strip()
-        if not stored or int(stored, 8) != sum(block[:148]) + 256 + sum(block[156:]):
+        if not stored or int(stored, 8) != _header_sum(block):
             raise tarfile.ReadError("tar header checksum mismatch")
         size = int(_header_field(block, 124, 136).strip() or b"0", 8)
         kind = block[156:157]
