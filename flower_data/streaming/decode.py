@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image, ImageStat
+from PIL import Image
 
 from flower_data.shards import ShardFormatError, ShardSample, decode_sample
 
@@ -208,6 +208,9 @@ def sample_augment(rng: np.random.Generator, h: int, w: int) -> AugmentParams:
 _LUMA = np.array([0.299, 0.587, 0.114])
 _RGB_TO_YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
 _YIQ_TO_RGB = np.linalg.inv(_RGB_TO_YIQ)
+_EYE = np.eye(3)
+_GREY = np.outer(np.ones(3), _LUMA)  # x -> grey(x) in every channel
+_LEVELS = np.arange(256, dtype=np.int64)
 
 
 def colour_affine(p: AugmentParams, mean_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -218,15 +221,15 @@ def colour_affine(p: AugmentParams, mean_rgb: np.ndarray) -> tuple[np.ndarray, n
     ``2 pi h``. Composing them (no clamping in between) makes the whole jitter one Pillow matrix
     conversion; the hue rotation approximates torchvision's HSV shift (same angle, same range).
     """
-    a_total, t_total, mean = np.eye(3), np.zeros(3), np.asarray(mean_rgb, dtype=np.float64)
+    a_total, t_total, mean = _EYE, np.zeros(3), np.asarray(mean_rgb, dtype=np.float64)
     for op in p.order:
         if op == 0:
-            a, t = p.brightness * np.eye(3), np.zeros(3)
+            a, t = p.brightness * _EYE, np.zeros(3)
         elif op == 1:
             m = float(_LUMA @ mean)
-            a, t = p.contrast * np.eye(3), np.full(3, (1 - p.contrast) * m)
+            a, t = p.contrast * _EYE, np.full(3, (1 - p.contrast) * m)
         elif op == 2:
-            a, t = p.saturation * np.eye(3) + (1 - p.saturation) * np.outer(np.ones(3), _LUMA), np.zeros(3)
+            a, t = p.saturation * _EYE + (1 - p.saturation) * _GREY, np.zeros(3)
         else:
             c, sn = math.cos(2 * math.pi * p.hue), math.sin(2 * math.pi * p.hue)
             rot = np.array([[1, 0, 0], [0, c, sn], [0, -sn, c]])  # positive h turns red towards yellow, as HSV
@@ -235,13 +238,26 @@ def colour_affine(p: AugmentParams, mean_rgb: np.ndarray) -> tuple[np.ndarray, n
     return a_total, t_total
 
 
+def _mean_rgb(img: Image.Image) -> np.ndarray:
+    """Per-channel mean, exactly as ``ImageStat.Stat(img).mean`` (integer sums of Pillow's histogram,
+    one true division), without its Python loop over 768 bins (half of its cost)."""
+    h = np.asarray(img.histogram(), dtype=np.int64).reshape(-1, 256)
+    sums, counts = h @ _LEVELS, h.sum(axis=1)
+    return np.array([int(s) / int(c) if c else 0 for s, c in zip(sums, counts, strict=True)])
+
+
+def _is_identity(a: np.ndarray, t: np.ndarray) -> bool:
+    # np.allclose(a, I) and np.allclose(t, 0) (rtol 1e-5, atol 1e-8), without allclose's overhead
+    return bool(np.all(np.abs(a - _EYE) <= 1e-8 + 1e-5 * _EYE) and np.all(np.abs(t) <= 1e-8))
+
+
 def augment(img: Image.Image, p: AugmentParams) -> Image.Image:
     """Apply one draw: a crop resized back (bilinear) and one matrix colour conversion, both Pillow C code."""
     w, h = img.size
     if p.box != (0, 0, w, h):
         img = img.resize((w, h), Image.Resampling.BILINEAR, box=p.box)
-    a, t = colour_affine(p, np.asarray(ImageStat.Stat(img).mean))
-    if not (np.allclose(a, np.eye(3)) and np.allclose(t, 0)):
+    a, t = colour_affine(p, _mean_rgb(img))
+    if not _is_identity(a, t):
         matrix = tuple(float(v) for row in np.concatenate([a, t[:, None]], axis=1) for v in row)
         img = img.convert("RGB", matrix)
     return img
