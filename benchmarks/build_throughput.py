@@ -1,13 +1,19 @@
 """Soup build throughput against its floors, in one run (images per second, one 256x256 JPEG view).
 
     (a) bare TFDS read: iterate the twin and decode every image (TensorFlow's decoder)
-    (b) the per-image floor of the work: decode, Lanczos-resize to 224x224, JPEG-encode, one process
+    (b) the per-image floor of the work: decode, Lanczos-resize to 224x224, JPEG-encode, one process,
+        with the very function the build calls per frame (``images.resize_encode``)
     (c) build_soup's build (both passes, shards, index, report) on a local Ray with 1 and 2 workers
+
+(c) is the steady state: Ray and its workers are started, and each worker has imported TensorFlow
+and opened the TFDS builder, before the clock starts; that start-up is timed and reported apart
+(a long build pays it once per worker). The clock then covers the whole ``run_build``: planning,
+both passes, shards, soup.json, statistics, report and plots.
 
 Targets: c1 >= 0.8 x b; c2 >= 1.8 x c1; peak worker RSS flat between the half-size and full-size
 twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 2-4 minutes on 2 cores)::
 
-    python benchmarks/build_throughput.py --episodes 160 --json benchmarks/out/build_throughput.json
+    python benchmarks/build_throughput.py --episodes 240 --json benchmarks/out/build_throughput.json
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 MANIFEST = """\
 name: bench
@@ -61,16 +68,17 @@ def encoded_frames(path: str) -> list[bytes]:
 
 
 def bare_loop(frames: list[bytes]) -> tuple[int, float]:
-    from flower_data.images import decode_resize, encode_jpeg
+    from flower_data.images import resize_encode
 
     t0 = time.perf_counter()
     for f in frames:
-        encode_jpeg(decode_resize(f, (224, 224)), 95)
+        resize_encode(f, (224, 224), 95)
     return len(frames), time.perf_counter() - t0
 
 
-def our_build(manifest_path: Path, out: Path, workers: int) -> tuple[float, int]:
-    """Wall seconds and peak worker RSS (KiB) of a fresh build on a local Ray with ``workers`` CPUs."""
+def our_build(manifest_path: Path, out: Path, workers: int, twin: str) -> dict[str, Any]:
+    """Wall seconds (steady state), start-up seconds, phases, task CPU seconds, worker processes and
+    peak worker RSS (KiB) of a fresh build on a local Ray with ``workers`` CPUs."""
     from flower_data.build import BuildOptions
     from flower_data.build_driver import run_build
     from flower_data.manifest import load_manifest
@@ -78,32 +86,51 @@ def our_build(manifest_path: Path, out: Path, workers: int) -> tuple[float, int]
 
     shutil.rmtree(out, ignore_errors=True)
     manifest = load_manifest(manifest_path)
+    t_start = time.perf_counter()
     init_ray("local", num_cpus=workers, log=lambda s: None)
     try:
-        # Start the workers (and their imports) before the clock, as a long build amortises them.
+        # Start-up, outside the steady-state clock: every worker imports TensorFlow and opens the
+        # builder (6-7 s per fresh worker on 2 busy cores), as the first task of a long build would.
         import ray
 
         @ray.remote(num_cpus=1)
-        def warm() -> int:
-            import tensorflow_datasets  # noqa: F401
-
+        def warm(path: str) -> int:
             import flower_data.build  # noqa: F401
+            from flower_data.sources.rlds import import_tf
 
+            import_tf()
+            import tensorflow_datasets as tfds
+
+            tfds.builder_from_directory(path)
+            time.sleep(0.5)  # hold the CPU so that each warm task lands on its own worker
             return os.getpid()
 
-        ray.get([warm.remote() for _ in range(workers)])
+        warm_pids = set(ray.get([warm.remote(twin) for _ in range(workers)]))
+        startup = time.perf_counter() - t_start
+        load0 = os.getloadavg()[0]
         t0 = time.perf_counter()
         res = run_build(
-            manifest, BuildOptions(output=str(out), max_episodes_per_task=16), RayExecutor(), log=lambda s: None
+            manifest, BuildOptions(output=str(out), max_episodes_per_task=20), RayExecutor(), log=lambda s: None
         )
-        return time.perf_counter() - t0, res.peak_task_rss_kib
+        wall = time.perf_counter() - t0
+        return {
+            "seconds": wall,
+            "startup_seconds": startup,
+            "phases": res.phase_seconds,
+            "task_cpu_seconds": res.task_cpu_seconds,
+            "worker_processes": res.worker_pids,
+            "warmed_workers": len(warm_pids),
+            "peak_rss_kib": res.peak_task_rss_kib,
+            "load_before": load0,
+            "load_after": os.getloadavg()[0],
+        }
     finally:
         shutdown_ray()
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", type=int, default=160, help="episodes of the full-size twin (default 160)")
+    p.add_argument("--episodes", type=int, default=240, help="episodes of the full-size twin (default 240)")
     p.add_argument("--json", default="benchmarks/out/build_throughput.json", help="where to write the results")
     p.add_argument("--workdir", default=None, help="scratch folder (default: a temporary one, removed)")
     args = p.parse_args(argv)
@@ -125,9 +152,11 @@ def main(argv: list[str] | None = None) -> int:
         n_a, t_a = bare_tfds(twin_full)
         frames = encoded_frames(twin_full)
         n_b, t_b = bare_loop(frames)
-        t_c1, rss_c1 = our_build(man_full, work / "soup1", 1)
-        t_c2, rss_c2 = our_build(man_full, work / "soup2", 2)
-        t_c2h, rss_c2h = our_build(paths["half"][1], work / "soup2h", 2)
+        c1 = our_build(man_full, work / "soup1", 1, twin_full)
+        c2 = our_build(man_full, work / "soup2", 2, twin_full)
+        c2h = our_build(paths["half"][1], work / "soup2h", 2, paths["half"][0])
+        t_c1, t_c2, t_c2h = c1["seconds"], c2["seconds"], c2h["seconds"]
+        rss_c1, rss_c2, rss_c2h = c1["peak_rss_kib"], c2["peak_rss_kib"], c2h["peak_rss_kib"]
         n_half = len(encoded_frames(paths["half"][0]))
         n = len(frames)
         rate = {
@@ -149,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 "c2/a": rate["c2_build_2_workers"] / rate["a_bare_tfds"],
             },
             peak_worker_rss_mib={"c1_full": rss_c1 / 1024, "c2_full": rss_c2 / 1024, "c2_half": rss_c2h / 1024},
+            builds={"c1": c1, "c2": c2, "c2_half": c2h},
         )
     finally:
         if args.workdir is None:
@@ -166,6 +196,15 @@ def main(argv: list[str] | None = None) -> int:
     rss = results["peak_worker_rss_mib"]
     assert isinstance(rss, dict)
     print("peak worker RSS (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in rss.items()))
+    builds = results["builds"]
+    assert isinstance(builds, dict)
+    for k, b in builds.items():
+        ph = ", ".join(f"{p} {v:.1f}" for p, v in b["phases"].items())
+        print(
+            f"{k}: start-up {b['startup_seconds']:.1f} s (not in the clock); phases {ph}; task CPU "
+            f"{b['task_cpu_seconds']:.1f} s; {b['worker_processes']} worker process(es); "
+            f"load {b['load_before']:.1f} -> {b['load_after']:.1f}"
+        )
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {args.json}")

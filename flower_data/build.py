@@ -10,10 +10,16 @@
                     earlier run when it and its shards verify (resume)
 
 Skips are decided once, in the statistics pass, and handed to the write pass: an episode is
-either in the statistics and the shards, or in neither. Images are checked in the statistics
-pass by decoding every frame in JPEG draft mode (1/8 scale: the whole entropy stream is read, so a
-truncated or garbled frame fails, at a fraction of a full decode's cost). The write pass treats any
-new failure as an error of the build, not a skip.
+either in the statistics and the shards, or in neither. Images are checked once, in the statistics
+pass, by decoding every frame in JPEG draft mode (1/8 scale: the whole entropy stream is read, so a
+truncated or garbled frame fails, at a fraction of a full decode's cost): by the reader where it
+verifies frames itself (an RLDS source with ``verify_images`` on, the default, which also checks
+each frame's size), else by ``check_frame`` here. The write pass reads with the reader's check
+off (``_NO_VERIFY``; its full decode would catch any damage anyway) and treats any new failure as
+an error of the build, not a skip.
+
+Sources are opened once per worker process and dataset (``_source``): Ray reuses a worker for many
+tasks, so a TFDS builder, its parse spec and TensorFlow itself are set up once, not per task.
 
 Everything a task writes is a pure function of its inputs: the shard bytes, the shard names (the
 driver assigns each task its shard indices before the write pass) and the records, which carry
@@ -38,11 +44,11 @@ import numpy as np
 from flower_data.action_spaces import ActionSpace
 from flower_data.chunking import chunk_actions
 from flower_data.episode import Episode, EpisodeError, RawEpisode, ReadSlice, Skip
-from flower_data.images import decode_resize, encode_jpeg
+from flower_data.images import resize_encode
 from flower_data.manifest import DatasetEntry, Manifest
 from flower_data.normalize import normalize
 from flower_data.shards import ShardInfo, ShardSample, shard_name, verify_shard, write_shard
-from flower_data.sources import open_source
+from flower_data.sources import Source, open_source
 from flower_data.standardize import standardize
 from flower_data.stats import ArrayStats, RunningStats
 
@@ -123,8 +129,31 @@ def _digest(obj: Any) -> str:
 def _atomic_write_json(path: Path, obj: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1) + "\n")
+    tmp.write_text(json.dumps(obj, sort_keys=True, separators=(",", ":")) + "\n")
     os.replace(tmp, path)
+
+
+#: Source options that turn a reader's own frame check off, by format (for the write pass: see the module docstring).
+_NO_VERIFY: dict[str, dict[str, Any]] = {"rlds": {"verify_images": False}}
+#: Sources opened by this process: (reader class, dataset, format, path, split, options) -> Source.
+_SOURCES: dict[tuple[Any, ...], Source] = {}
+_MAX_SOURCES = 16
+
+
+def _source(entry: DatasetEntry, *, verify: bool = True) -> Source:
+    """The entry's source, opened once per process (``verify=False``: without the reader's frame check)."""
+    from flower_data.sources import READERS
+
+    src = entry.source
+    options = dict(src.options)
+    if not verify:
+        options.update(_NO_VERIFY.get(src.format, {}))
+    key = (READERS.get(src.format), entry.name, src.format, src.path, src.split, json.dumps(options, sort_keys=True))
+    if key not in _SOURCES:
+        if len(_SOURCES) >= _MAX_SOURCES:
+            _SOURCES.pop(next(iter(_SOURCES)))
+        _SOURCES[key] = open_source(entry.name, src.format, src.path, src.split, options)
+    return _SOURCES[key]
 
 
 def _read_json(path: Path) -> Any | None:
@@ -183,9 +212,12 @@ def check_frame(frame: bytes | np.ndarray) -> str | None:
     return None
 
 
-def _check_images(ep: Episode, entry: DatasetEntry) -> None:
+def _check_images(ep: Episode, entry: DatasetEntry, *, encoded: bool) -> None:
+    """Check every frame; encoded ones only with ``encoded`` (else the reader checked those bytes already)."""
     for view, frames in ep.images.items():
         for t, frame in enumerate(frames):
+            if not encoded and not isinstance(frame, np.ndarray):
+                continue
             why = check_frame(frame)
             if why is not None:
                 key = entry.images.get(view, view)
@@ -195,9 +227,12 @@ def _check_images(ep: Episode, entry: DatasetEntry) -> None:
 def _episodes(
     ctx: BuildContext, task: BuildTask, *, check_images: bool
 ) -> Iterator[tuple[RawEpisode | Skip, Episode | Skip]]:
-    """The task's episodes standardised, or the Skip that replaced each."""
+    """The task's episodes standardised, or the Skip that replaced each. ``check_images``: the statistics
+    pass (every frame is checked once: by the reader if it verifies frames itself, else here);
+    otherwise the write pass (no draft-mode check at all: its full decode fails loudly instead)."""
     entry, space = ctx.entry(task.dataset), ctx.space(task.dataset)
-    src = open_source(entry.name, entry.source.format, entry.source.path, entry.source.split, entry.source.options)
+    src = _source(entry, verify=check_images)
+    reader_checked = bool(getattr(src, "verify_images", False))
     for raw in src.read(task.part, images=True, errors="skip"):
         if isinstance(raw, Skip):
             yield raw, raw
@@ -205,7 +240,7 @@ def _episodes(
         try:
             ep = standardize(raw, entry, space)
             if check_images:
-                _check_images(ep, entry)
+                _check_images(ep, entry, encoded=not reader_checked)
         except EpisodeError as e:
             yield raw, e.to_skip(raw.index)
             continue
@@ -418,9 +453,8 @@ def episode_samples(ctx: BuildContext, plan: WritePlan, ep: Episode) -> list[Sha
         pq01, pq99, pmask = _arr(plan.proprio_norm)
         proprio = normalize(ep.proprio.astype(np.float64), pq01, pq99, pmask).astype(np.float32)
     size = (int(m.image_size[0]), int(m.image_size[1]))
-    jpegs: dict[str, list[bytes]] = {}
-    for view, frames in ep.images.items():
-        jpegs[view] = [encode_jpeg(decode_resize(f, size), ctx.options.jpeg_quality) for f in frames]
+    quality = ctx.options.jpeg_quality
+    jpegs = {view: [resize_encode(f, size, quality) for f in frames] for view, frames in ep.images.items()}
     out: list[ShardSample] = []
     for t in range(ep.length):
         out.append(

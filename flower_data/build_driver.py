@@ -85,15 +85,27 @@ class BuildResult:
     """Wall time of the whole build."""
     peak_task_rss_kib: int
     """Largest peak RSS a task's worker process reported (KiB)."""
+    phase_seconds: dict[str, float]
+    """Wall time of each stage on the driver: plan, statistics, write, outputs (the benchmark's breakdown)."""
+    task_cpu_seconds: float
+    """CPU time the tasks used (user + system of their worker, summed over tasks)."""
+    worker_pids: int
+    """Distinct worker processes that ran tasks (Ray reuses a worker for many tasks)."""
 
 
 def _timed(fn: Callable[[BuildContext, Any], dict[str, Any]]) -> Callable[[BuildContext, Any], dict[str, Any]]:
     def run(ctx: BuildContext, item: Any) -> dict[str, Any]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn(ctx, item)
         # ru_maxrss (KiB on Linux): the worker process's peak so far, for the memory benchmark.
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        return {**out, "seconds": time.perf_counter() - t0, "peak_rss_kib": int(peak)}
+        return {
+            **out,
+            "seconds": time.perf_counter() - t0,
+            "cpu_seconds": time.process_time() - c0,
+            "peak_rss_kib": int(peak),
+            "pid": os.getpid(),
+        }
 
     run.__name__ = fn.__name__
     return run
@@ -144,6 +156,7 @@ def run_build(
     ctx = BuildContext(manifest=manifest, options=options)
     names = [d.name for d in manifest.datasets]
 
+    phases: dict[str, float] = {}
     tasks = plan_tasks(manifest, options.max_episodes_per_task)
     by_ds: dict[str, list[BuildTask]] = {n: [] for n in names}
     for t in tasks:
@@ -158,9 +171,14 @@ def run_build(
     seconds = dict.fromkeys(names, 0.0)
     merged = {n: DatasetStats(dataset=n) for n in names}
     peak_rss = 0
+    cpu = 0.0
+    pids: set[int] = set()
+    phases["plan"] = time.perf_counter() - t_start
     for i, part in in_order(executor.map(timed_stats_task, ctx, tasks, "statistics")):
         t = tasks[i]
         peak_rss = max(peak_rss, int(part.get("peak_rss_kib", 0)))
+        cpu += float(part.get("cpu_seconds", 0.0))
+        pids.add(int(part.get("pid", 0)))
         merged[t.dataset].add(t.ordinal, part)
         seconds[t.dataset] += float(part.get("seconds", 0.0))
     check_skips([merged[n] for n in names], strict=options.strict)
@@ -169,14 +187,18 @@ def run_build(
     for n in names:
         plans.extend(p for p in assign_shards(ctx, by_ds[n], merged[n]) if p.num_shards > 0)
     records: dict[int, dict[str, Any]] = {}
+    phases["statistics"] = time.perf_counter() - t_start - sum(phases.values())
     for i, rec in executor.map(timed_write_task, ctx, plans, "write"):
         records[i] = rec
         peak_rss = max(peak_rss, int(rec.get("peak_rss_kib", 0)))
+        cpu += float(rec.get("cpu_seconds", 0.0))
+        pids.add(int(rec.get("pid", 0)))
         seconds[plans[i].task.dataset] += float(rec.get("seconds", 0.0))
     reused = sum(1 for r in records.values() if r.get("reused"))
     if reused:
         log(f"write: {reused} of {len(plans)} tasks reused from an earlier run (their shards verified)")
 
+    phases["write"] = time.perf_counter() - t_start - sum(phases.values())
     spaces = [SoupActionSpace.from_space(manifest.action_spaces[s]) for s in manifest.used_action_spaces()]
     soup_datasets: list[SoupDataset] = []
     reports: list[DatasetReport] = []
@@ -248,6 +270,7 @@ def run_build(
     elapsed = time.perf_counter() - t_start
     report_path, plots_dir = write_report(out, index, reports, options=options, seconds=elapsed)
     assert (out / STATE_DIR).is_dir()
+    phases["outputs"] = time.perf_counter() - t_start - sum(phases.values())
     return BuildResult(
         index=index,
         soup_path=soup_path,
@@ -256,4 +279,7 @@ def run_build(
         datasets=tuple(reports),
         seconds=elapsed,
         peak_task_rss_kib=peak_rss,
+        phase_seconds=phases,
+        task_cpu_seconds=cpu,
+        worker_pids=len(pids),
     )

@@ -27,6 +27,10 @@ size of JPEG re-encoding noise itself. Frames smaller than 4x the target (all th
 datasets: 128-320 px) are not drafted at all and give exactly the full-decode result.
 ``draft=False`` turns it off.
 
+``resize_encode(frame, (h, w), quality)`` is ``encode_jpeg(decode_resize(frame, (h, w)), quality)`` in
+one step: it hands the resized Pillow image straight to the encoder instead of going through a
+numpy array and back, and gives the same bytes (the build uses it; so does the throughput floor).
+
 ``encode_jpeg`` uses fixed settings (baseline, 4:2:0 chroma subsampling, no optimisation, no
 EXIF/ICC), so the same pixels give the same bytes with the same Pillow/libjpeg build.
 """
@@ -86,13 +90,34 @@ def decode(frame: bytes | np.ndarray) -> np.ndarray:
     return np.asarray(_open(frame, None).convert("RGB"))
 
 
-def decode_resize(frame: bytes | np.ndarray, size: tuple[int, int], *, draft: bool = True) -> np.ndarray:
-    """uint8 ``[h, w, 3]`` RGB of ``frame`` resized to ``size = (h, w)`` with Lanczos (module docstring)."""
+def _resized(frame: bytes | np.ndarray, size: tuple[int, int], draft: bool) -> Image.Image:
     h, w = _check_size(size)
-    im = _open(frame, (w, h) if draft else None).convert("RGB")
+    im = _open(frame, (w, h) if draft else None)
+    if im.mode != "RGB":  # convert() of an RGB image would only copy it
+        im = im.convert("RGB")
     if im.size != (w, h):
         im = im.resize((w, h), Image.Resampling.LANCZOS)
-    return np.asarray(im)
+    return im
+
+
+def decode_resize(frame: bytes | np.ndarray, size: tuple[int, int], *, draft: bool = True) -> np.ndarray:
+    """uint8 ``[h, w, 3]`` RGB of ``frame`` resized to ``size = (h, w)`` with Lanczos (module docstring)."""
+    return np.asarray(_resized(frame, size, draft))
+
+
+def _save_jpeg(im: Image.Image, quality: int) -> bytes:
+    if not 1 <= quality <= 100:
+        raise ValueError(f"encode_jpeg: quality must be in [1, 100], got {quality}")
+    buf = io.BytesIO()
+    im.save(buf, format="JPEG", quality=quality, subsampling=2, optimize=False, progressive=False)
+    return buf.getvalue()
+
+
+def resize_encode(
+    frame: bytes | np.ndarray, size: tuple[int, int], quality: int = DEFAULT_QUALITY, *, draft: bool = True
+) -> bytes:
+    """``encode_jpeg(decode_resize(frame, size, draft=draft), quality)`` without the numpy round trip (same bytes)."""
+    return _save_jpeg(_resized(frame, size, draft), quality)
 
 
 def encode_jpeg(img: np.ndarray, quality: int = DEFAULT_QUALITY) -> bytes:
@@ -100,10 +125,4 @@ def encode_jpeg(img: np.ndarray, quality: int = DEFAULT_QUALITY) -> bytes:
     img = np.asarray(img)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"encode_jpeg: expected uint8 [h, w, 3], got {img.dtype} {list(img.shape)}")
-    if not 1 <= quality <= 100:
-        raise ValueError(f"encode_jpeg: quality must be in [1, 100], got {quality}")
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(img)).save(
-        buf, format="JPEG", quality=quality, subsampling=2, optimize=False, progressive=False
-    )
-    return buf.getvalue()
+    return _save_jpeg(Image.fromarray(np.ascontiguousarray(img)), quality)
