@@ -7,6 +7,10 @@ soup the build job (pipelines/build_soup.py) makes from it (224x224 JPEG shards)
 (b) make_loader with 1 and 2 workers, augmentation off and on (batch 32, eval vs train);
 (c) tf.data over the RLDS twin as OpenVLA does it: read episodes, 20-step action chunks,
     decode + Lanczos-resize to 224, normalise actions with q01/q99, batch 32, AUTOTUNE.
+All pipelines run back to back in each of ``--rounds`` rounds; the table gives medians, and each
+ratio is the median of its per-round ratios (so a change in the machine's load hits both sides).
+Besides samples/s, every pipeline's CPU time per sample (all its processes and threads) is
+reported: on a shared machine it says what a pipeline costs independently of what else runs.
 Then the resident memory (main + workers) of (b, 2 workers) after each of five passes.
 
 Targets: (b, aug off, 1 worker) >= 0.85 x (a); (b, 2 workers) >= 3 x (c); memory within 10 %.
@@ -81,11 +85,11 @@ def prepare(out: Path, episodes: int) -> tuple[Path, Path]:
     return rlds, soup / "soup.json"
 
 
-def bare_loop(soup_json: Path) -> tuple[float, int]:
+def bare_loop(soup_json: Path) -> tuple[dict[str, float], int]:
     from flower_data.soup import load_soup
 
     index = load_soup(soup_json)
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
     for url in index.shard_urls("bridge_dataset"):
         with tarfile.open(url, mode="r|") as tf:
             for info in tf:
@@ -94,12 +98,18 @@ def bare_loop(soup_json: Path) -> tuple[float, int]:
                 if info.name.endswith(".primary.jpg"):
                     np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
                     n += 1
-    return n / (time.perf_counter() - t0), n
+    return {"samples_per_s": n / (time.perf_counter() - t0), "cpu_us": 1e6 * (time.process_time() - c0) / n}, n
 
 
 def rss_tree(pid: int) -> int:
     p = psutil.Process(pid)
     return sum(q.memory_info().rss for q in [p, *p.children(recursive=True)])
+
+
+def cpu_tree(pid: int) -> float:
+    """User + system seconds of a process and its live children (the loader's workers)."""
+    p = psutil.Process(pid)
+    return sum(sum(q.cpu_times()[:2]) for q in [p, *p.children(recursive=True)])
 
 
 def ours(soup_json: Path, workers: int, train: bool, samples: int, passes: int = 1) -> dict[str, Any]:
@@ -111,17 +121,23 @@ def ours(soup_json: Path, workers: int, train: bool, samples: int, passes: int =
     for _ in range(warm):
         next(it)
     per_pass = max(1, samples // BATCH)
-    rates, rss = [], []
+    rates, cpus, rss = [], [], []
     for _ in range(passes):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_tree(os.getpid())
         for _ in range(per_pass):
             next(it)
         rates.append(per_pass * BATCH / (time.perf_counter() - t0))
+        cpus.append(1e6 * (cpu_tree(os.getpid()) - c0) / (per_pass * BATCH))
         rss.append(rss_tree(os.getpid()))
-    return {"samples_per_s": float(np.median(rates)), "rss_bytes": rss, "skipped": loader.stats()["skipped_total"]}
+    return {
+        "samples_per_s": float(np.median(rates)),
+        "cpu_us": float(np.median(cpus)),
+        "rss_bytes": rss,
+        "skipped": loader.stats()["skipped_total"],
+    }
 
 
-def tfdata(rlds: Path, soup_json: Path, samples: int) -> float:
+def tfdata(rlds: Path, soup_json: Path, samples: int) -> dict[str, float]:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     import tensorflow as tf
     import tensorflow_datasets as tfds
@@ -176,10 +192,40 @@ def tfdata(rlds: Path, soup_json: Path, samples: int) -> float:
     for _ in range(4):
         next(it)
     n = max(1, samples // BATCH)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()  # process time: all of tf.data's threads
     for _ in range(n):
         next(it)
-    return n * BATCH / (time.perf_counter() - t0)
+    return {
+        "samples_per_s": n * BATCH / (time.perf_counter() - t0),
+        "cpu_us": 1e6 * (time.process_time() - c0) / (n * BATCH),
+    }
+
+
+PIPELINES = ("bare_loop", "ours_w1_noaug", "ours_w1_aug", "ours_w2_noaug", "ours_w2_aug", "tfdata_openvla")
+RATIOS = {  # name: (numerator, denominator, factor on the denominator); samples/s
+    "ours_w1_noaug / bare": ("ours_w1_noaug", "bare_loop", 1),
+    "ours_w2_noaug / (2 x bare)": ("ours_w2_noaug", "bare_loop", 2),
+    "ours_w2_noaug / tfdata": ("ours_w2_noaug", "tfdata_openvla", 1),
+    "ours_w2_aug / tfdata": ("ours_w2_aug", "tfdata_openvla", 1),
+}
+
+
+def one_round(rlds: Path, soup_json: Path, total: int) -> dict[str, dict[str, float]]:
+    """Every pipeline once, back to back (so a change in the machine's load hits all of them alike)."""
+    r: dict[str, dict[str, float]] = {"bare_loop": bare_loop(soup_json)[0]}
+    for w in (1, 2):
+        for train in (False, True):
+            m = ours(soup_json, w, train, total)
+            r[f"ours_w{w}_{'aug' if train else 'noaug'}"] = {k: m[k] for k in ("samples_per_s", "cpu_us")}
+    child = subprocess.run(  # a child, so TensorFlow's threads and memory stay out of our numbers
+        [sys.executable, __file__, "--tfdata-only", str(rlds), str(soup_json), str(total)],
+        check=True,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"},
+    )
+    r["tfdata_openvla"] = json.loads(child.stdout.strip().splitlines()[-1])
+    return r
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -187,43 +233,42 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=80, help="episodes of the bridge twin (default 80, ~2,400 samples)")
     ap.add_argument("--out", default="benchmarks/out/loader", help="work folder; results.json goes here")
     ap.add_argument("--passes", type=int, default=5, help="passes for the memory check (default 5)")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of all pipelines; medians are reported (default 3)")
     ap.add_argument("--tfdata-only", nargs=3, metavar=("RLDS", "SOUP", "SAMPLES"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.tfdata_only:  # run in a child so TensorFlow's threads and memory stay out of our numbers
+    if args.tfdata_only:
         rl, sj, n = args.tfdata_only
         print(json.dumps(tfdata(Path(rl), Path(sj), int(n))))
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rlds, soup_json = prepare(out, args.episodes)
-    a, total = bare_loop(soup_json)
-    res: dict[str, Any] = {"cores": os.cpu_count(), "samples": total, "batch_size": BATCH, "bare_loop": a}
-    for w in (1, 2):
-        for train in (False, True):
-            res[f"ours_w{w}_{'aug' if train else 'noaug'}"] = ours(soup_json, w, train, total)["samples_per_s"]
+    total = bare_loop(soup_json)[1]
+    rounds = [one_round(rlds, soup_json, total) for _ in range(args.rounds)]
+    med = {p: {k: float(np.median([r[p][k] for r in rounds])) for k in ("samples_per_s", "cpu_us")} for p in PIPELINES}
+    res: dict[str, Any] = {"cores": os.cpu_count(), "samples": total, "batch_size": BATCH, "rounds": rounds}
+    res.update({p: med[p]["samples_per_s"] for p in PIPELINES})
+    res["cpu_us_per_sample"] = {p: med[p]["cpu_us"] for p in PIPELINES}
+    # Ratios per round (pipelines measured minutes apart would see different loads), then the median.
+    res["ratios"] = {
+        name: float(np.median([r[a]["samples_per_s"] / (f * r[b]["samples_per_s"]) for r in rounds]))
+        for name, (a, b, f) in RATIOS.items()
+    }
+    res["cpu_ratios"] = {  # CPU time per sample: what the pipelines cost, whatever else runs on the machine
+        "bare / ours_w1_noaug (incl. main process)": med["bare_loop"]["cpu_us"] / med["ours_w1_noaug"]["cpu_us"],
+        "tfdata / ours_w2_noaug (incl. main process)": med["tfdata_openvla"]["cpu_us"] / med["ours_w2_noaug"]["cpu_us"],
+    }
     mem = ours(soup_json, 2, False, total, passes=args.passes)
-    child = subprocess.run(
-        [sys.executable, __file__, "--tfdata-only", str(rlds), str(soup_json), str(total)],
-        check=True,
-        capture_output=True,
-        text=True,
-        env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"},
-    )
-    res["tfdata_openvla"] = float(child.stdout.strip().splitlines()[-1])
     res["rss_mb_per_pass"] = [round(r / 2**20, 1) for r in mem["rss_bytes"]]
     rss = mem["rss_bytes"]
     res["rss_growth"] = max(rss) / rss[0] - 1
-    res["ratios"] = {
-        "ours_w1_noaug / bare": res["ours_w1_noaug"] / a,
-        "ours_w2_noaug / (2 x bare)": res["ours_w2_noaug"] / (2 * a),
-        "ours_w2_noaug / tfdata": res["ours_w2_noaug"] / res["tfdata_openvla"],
-        "ours_w2_aug / tfdata": res["ours_w2_aug"] / res["tfdata_openvla"],
-    }
-    print(f"{'pipeline':34s} {'samples/s':>10s}")
-    for k in ("bare_loop", "ours_w1_noaug", "ours_w1_aug", "ours_w2_noaug", "ours_w2_aug", "tfdata_openvla"):
-        print(f"{k:34s} {res[k]:10.1f}")
+    print(f"{'pipeline':34s} {'samples/s':>10s} {'CPU us/sample':>14s}   (medians of {args.rounds} rounds)")
+    for p in PIPELINES:
+        print(f"{p:34s} {med[p]['samples_per_s']:10.1f} {med[p]['cpu_us']:14.0f}")
     for k, v in res["ratios"].items():
         print(f"{k:34s} {v:10.2f}")
+    for k, v in res["cpu_ratios"].items():
+        print(f"CPU {k:44s} {v:6.2f}")
     print(f"{'RSS MB per pass (2 workers)':34s} {res['rss_mb_per_pass']}  growth {100 * res['rss_growth']:.1f} %")
     (out / "results.json").write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {out / 'results.json'}")
