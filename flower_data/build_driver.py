@@ -43,7 +43,7 @@ from flower_data.build import (
 from flower_data.chunking import PADDING_RULE
 from flower_data.manifest import Manifest
 from flower_data.shards import ShardInfo
-from flower_data.soup import SoupActionSpace, SoupDataset, SoupIndex, write_soup
+from flower_data.soup import SoupDataset, SoupIndex, write_soup
 from flower_data.stats import DatasetStatistics
 
 
@@ -199,7 +199,7 @@ def run_build(
         log(f"write: {reused} of {len(plans)} tasks reused from an earlier run (their shards verified)")
 
     phases["write"] = time.perf_counter() - t_start - sum(phases.values())
-    spaces = [SoupActionSpace.from_space(manifest.action_spaces[s]) for s in manifest.used_action_spaces()]
+    spaces = [manifest.action_spaces[s] for s in manifest.used_action_spaces()]
     soup_datasets: list[SoupDataset] = []
     reports: list[DatasetReport] = []
     for n in names:

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from flower_data.action_spaces import ActionSpace
 from flower_data.shards import ShardInfo
 from flower_data.stats import DatasetStatistics
 
@@ -41,63 +42,6 @@ SOUP_FILE = "soup.json"
 
 class SoupFormatError(ValueError):
     """A soup index that cannot be read or does not follow the format; names the source and field."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class SoupActionSpace:
-    """An action space as the index records it (the model builds one head per entry, in order)."""
-
-    name: str
-    """Registry tag, e.g. ``eef_delta``."""
-    dim: int
-    """Number of action dimensions."""
-    gripper: tuple[int, ...]
-    """Indices of gripper dims (absolute, 1 = open, 0 = closed; not normalised)."""
-    kind: str
-    """``relative`` or ``absolute``."""
-    dim_names: tuple[str, ...]
-    """One name per dimension."""
-
-    def __post_init__(self) -> None:
-        if self.dim < 1 or any(not 0 <= g < self.dim for g in self.gripper):
-            raise ValueError(f"action space {self.name!r}: need dim >= 1 and gripper indices in [0, dim)")
-        if self.kind not in ("relative", "absolute"):
-            raise ValueError(f"action space {self.name!r}: kind must be 'relative' or 'absolute', got {self.kind!r}")
-        if len(self.dim_names) != self.dim:
-            raise ValueError(f"action space {self.name!r}: {len(self.dim_names)} dim_names for dim {self.dim}")
-
-    def norm_mask(self) -> list[bool]:
-        return [i not in self.gripper for i in range(self.dim)]
-
-    @classmethod
-    def from_space(cls, space: Any) -> SoupActionSpace:
-        """From anything with the attributes of ``flower_data.action_spaces.ActionSpace``."""
-        return cls(
-            name=space.name,
-            dim=int(space.dim),
-            gripper=tuple(int(g) for g in space.gripper),
-            kind=str(space.kind),
-            dim_names=tuple(space.dim_names),
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "dim": self.dim,
-            "gripper": list(self.gripper),
-            "kind": self.kind,
-            "dim_names": list(self.dim_names),
-        }
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> SoupActionSpace:
-        return cls(
-            name=d["name"],
-            dim=int(d["dim"]),
-            gripper=tuple(int(g) for g in d["gripper"]),
-            kind=d["kind"],
-            dim_names=tuple(d["dim_names"]),
-        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -195,7 +139,7 @@ class SoupIndex:
     """(h, w) of every stored image."""
     padding_rule: str
     """How chunks past an episode end were padded (``flower_data.chunking.PADDING_RULE``)."""
-    action_spaces: tuple[SoupActionSpace, ...]
+    action_spaces: tuple[ActionSpace, ...]
     """Ordered: a sample's ``action_space`` index points into this list."""
     datasets: tuple[SoupDataset, ...]
     """Ordered: a sample's ``dataset`` index points into this list."""
@@ -215,7 +159,7 @@ class SoupIndex:
     def dataset_index(self, name: str) -> int:
         return [d.name for d in self.datasets].index(self.dataset(name).name)
 
-    def action_space(self, name: str) -> SoupActionSpace:
+    def action_space(self, name: str) -> ActionSpace:
         for s in self.action_spaces:
             if s.name == name:
                 return s
@@ -298,9 +242,9 @@ class SoupIndex:
             st = d.statistics
             if st.action.dim != d.action_dim:
                 raise bad(f"{dw}: statistics.action has {st.action.dim} dims, action_dim is {d.action_dim}")
-            if list(st.action.mask) != space.norm_mask():
+            if list(st.action.mask) != space.norm_mask().tolist():
                 raise bad(
-                    f"{dw}: statistics.action.mask {list(st.action.mask)} != action space mask {space.norm_mask()}"
+                    f"{dw}: statistics.action.mask {list(st.action.mask)} != action space mask {space.norm_mask().tolist()}"
                 )
             if d.has_proprio != (st.proprio is not None):
                 raise bad(f"{dw}: has_proprio is {d.has_proprio} but statistics.proprio is {st.proprio is not None}")
@@ -344,7 +288,7 @@ class SoupIndex:
                 chunk_length=int(d["chunk_length"]),
                 image_size=(int(d["image_size"][0]), int(d["image_size"][1])),
                 padding_rule=d["padding_rule"],
-                action_spaces=tuple(SoupActionSpace.from_dict(s) for s in d["action_spaces"]),
+                action_spaces=tuple(ActionSpace.from_dict(s) for s in d["action_spaces"]),
                 datasets=tuple(SoupDataset.from_dict(x) for x in d["datasets"]),
                 location=location,
             )

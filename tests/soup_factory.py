@@ -16,7 +16,7 @@ from PIL import Image
 
 from flower_data.action_spaces import BUILTIN_SPACES
 from flower_data.shards import ShardSample, sample_key, shard_name, write_shard
-from flower_data.soup import SoupActionSpace, SoupDataset, SoupIndex, load_soup, write_soup
+from flower_data.soup import SoupDataset, SoupIndex, load_soup, write_soup
 from flower_data.stats import ArrayStats, DatasetStatistics
 
 
@@ -94,7 +94,7 @@ def make_soup(
     rng = np.random.default_rng(seed)
     h, w = image_size
     used = sorted({s.action_space for s in specs}, key=list(BUILTIN_SPACES).index)
-    spaces = tuple(SoupActionSpace.from_space(BUILTIN_SPACES[n]) for n in used)
+    spaces = tuple(BUILTIN_SPACES[n] for n in used)
     total_w = sum(s.weight for s in specs)
     datasets = []
     truth: dict[str, dict[str, ShardSample]] = {}

@@ -10,9 +10,9 @@ from functools import partial
 import numpy as np
 import pytest
 
+from flower_data.action_spaces import ActionSpace
 from flower_data.shards import ShardInfo, shard_name
 from flower_data.soup import (
-    SoupActionSpace,
     SoupDataset,
     SoupFormatError,
     SoupIndex,
@@ -21,10 +21,10 @@ from flower_data.soup import (
 )
 from flower_data.stats import ArrayStats, DatasetStatistics, RunningStats
 
-EEF = SoupActionSpace(
+EEF = ActionSpace(
     name="eef_delta", dim=7, gripper=(6,), kind="relative", dim_names=("dx", "dy", "dz", "dr", "dp", "dyaw", "grip")
 )
-JOINT = SoupActionSpace(
+JOINT = ActionSpace(
     name="joint_pos", dim=8, gripper=(7,), kind="absolute", dim_names=(*(f"j{i}" for i in range(7)), "grip")
 )
 
@@ -67,7 +67,7 @@ def make_index() -> SoupIndex:
                 episodes=5,
                 samples=50,
                 shards=_shards("bridge_dataset", [30, 20]),
-                statistics=_stats(7, EEF.norm_mask(), 7),
+                statistics=_stats(7, EEF.norm_mask().tolist(), 7),
                 skipped={"nan_action": 1, "too_short": 2},
                 has_proprio=True,
                 proprio_dim=7,
@@ -82,7 +82,7 @@ def make_index() -> SoupIndex:
                 episodes=5,
                 samples=50,
                 shards=_shards("kitchen", [50]),
-                statistics=_stats(8, JOINT.norm_mask(), None),
+                statistics=_stats(8, JOINT.norm_mask().tolist(), None),
                 skipped={},
                 has_proprio=False,
                 proprio_dim=0,
@@ -187,10 +187,8 @@ def test_statistics_layouts() -> None:
     assert replace(make_index(), location="x") == make_index()  # location does not take part in equality
 
 
-def test_action_spaces_from_the_registry() -> None:
+def test_action_spaces_round_trip_through_the_index() -> None:
     from flower_data.action_spaces import BUILTIN_SPACES
 
     for space in BUILTIN_SPACES.values():
-        s = SoupActionSpace.from_space(space)
-        assert s.to_dict() == space.to_dict()
-        assert s.norm_mask() == space.norm_mask().tolist()
+        assert ActionSpace.from_dict(json.loads(json.dumps(space.to_dict()))) == space
