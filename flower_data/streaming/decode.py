@@ -332,7 +332,7 @@ def empty_batch(layout: Layout, batch_size: int, *, shared: bool = False) -> dic
 
     All arrays of a batch live in one storage, so handing the batch from a worker process to the
     main process passes one shared-memory file instead of one per array (each costs a round trip to
-    the worker's fd server: it was a quarter of the main process's time per batch). ``shared``
+    the worker's fd server: most of the main process's time per batch). ``shared``
     allocates it in shared memory directly (in a DataLoader worker). Everything but the images is
     zeroed; :func:`fill_row` writes every image row whole (zeros for a missing view)."""
     specs = _batch_specs(layout, batch_size)
