@@ -128,6 +128,30 @@ def test_same_seed_same_batches_other_seed_other_batches(soup: Soup) -> None:
     assert [x["key"] for x in a] != [x["key"] for x in c]
 
 
+def test_worker_batches_equal_in_process_batches_in_one_buffer(soup: Soup) -> None:
+    """One worker plays the same single stream as the main process, so its batches must be equal
+    value for value (including the zero rows of a missing view); and every tensor of a batch must
+    be a view of one storage, so the hand-off to the main process passes one shared-memory file."""
+
+    def take(workers: int) -> list[dict]:
+        loader = make_loader(
+            str(soup.path), batch_size=8, num_workers=workers, seed=5, views=("primary", "wrist"), shuffle_buffer=8
+        )
+        return list(itertools.islice(loader, 3))
+
+    for x, y in zip(take(0), take(1), strict=True):
+        assert x.keys() == y.keys() and x["key"] == y["key"] and x["prompt"] == y["prompt"]
+        tensors = []
+        for k, v in y.items():
+            for t0, t1 in [(x[k][view], v[view]) for view in v] if isinstance(v, dict) else [(x[k], v)]:
+                if isinstance(t1, torch.Tensor):
+                    assert torch.equal(t0, t1), k
+                    assert t1.is_contiguous(), k
+                    tensors.append(t1)
+        assert len({t.untyped_storage().data_ptr() for t in tensors}) == 1
+        assert not y["image_mask"]["wrist"].all()  # the fixture mixes in a dataset without a wrist view
+
+
 def quality(path: Path, window: int, batches: int = 4) -> float:
     """Mean number of distinct episodes per batch of 256 from one dataset."""
     loader = make_loader(str(path), batch_size=256, train=False, shuffle_buffer=window)
