@@ -60,7 +60,7 @@ _JPEG_MAGIC = b"\xff\xd8\xff"
 # Fixed tar header metadata: with these, a shard's bytes depend on its samples alone.
 _TAR_USER = "flower"
 _TAR_MODE = 0o444
-_TAR_MTIME = 0.0
+_TAR_MTIME = 0  # an int: a float mtime makes tarfile add a PAX header to every member
 
 
 class ShardFormatError(ValueError):
@@ -307,7 +307,6 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
                 mode=_TAR_MODE,
                 mtime=_TAR_MTIME,
                 encoder=False,
-                format="USTAR_FORMAT",
             )
             try:
                 for s in samples:

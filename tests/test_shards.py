@@ -213,3 +213,17 @@ def test_sample_validation_and_names() -> None:
     with pytest.raises(ValueError):
         shard_name("a/b", "train", 0)
     assert sample_key(7, 12) == "000000007_00012"
+
+
+def test_tar_carries_no_per_member_pax_headers(tmp_path) -> None:
+    """Every member is one 512-byte header plus its padded data: no PAX extension records, which
+    a float mtime would add to each member (doubling small shards)."""
+    samples = [_sample(e, s) for e in range(2) for s in range(3)]
+    info = write_shard(tmp_path / "s.tar", samples)
+    with tarfile.open(tmp_path / "s.tar") as tar:
+        members = tar.getmembers()
+    assert members and all(m.pax_headers == {} and m.type == tarfile.REGTYPE for m in members)
+    assert all(m.mtime == 0 and m.uid == 0 and m.uname == "flower" for m in members)
+    payload = sum(512 + -(-m.size // 512) * 512 for m in members)
+    # tarfile closes with two zero blocks and pads the archive to a 10240-byte record.
+    assert payload + 1024 <= info.bytes <= -(-(payload + 1024) // 10240) * 10240
