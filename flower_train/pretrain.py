@@ -409,12 +409,17 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
 
 def main(argv: list[str] | None = None) -> int:
+    from flower_data.soup import SoupFormatError
+
     args = parse_args(argv)
     try:
         cfg = resolve_config(args)
         summary = train(cfg, preset=args.preset, soup_path=args.soup, run_dir=Path(args.output), resume=args.resume)
     except ConfigError as e:
         print(f"pretrain: {e}", file=sys.stderr)
+        return 2
+    except SoupFormatError as e:  # a soup that is missing, unreachable or malformed: the user's to fix
+        print(f"pretrain: error: {e}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(summary))

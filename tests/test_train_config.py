@@ -125,3 +125,14 @@ def test_world_size_check() -> None:
         check_world_size(1, {"WORLD_SIZE": "2"})
     with pytest.raises(SystemExit, match="starts only one process"):
         check_world_size(1, {"ACCELERATE_USE_CPU": "True", "MASTER_ADDR": "127.0.0.1"})
+
+
+def test_pretrain_reports_a_bad_soup_without_a_traceback(tmp_path, capsys):
+    from flower_train.pretrain import main
+
+    args = ["--preset", "debug", "--output", str(tmp_path / "run")]
+    assert main([*args, "--soup", str(tmp_path / "missing.json")]) == 2
+    assert "cannot read soup index" in capsys.readouterr().err
+    (tmp_path / "bad.json").write_text('{"format": "not-a-soup"}')
+    assert main([*args, "--soup", str(tmp_path / "bad.json")]) == 2
+    assert "expected 'flower-soup'" in capsys.readouterr().err
