@@ -107,7 +107,7 @@ def _header_sum(block: bytes) -> int:
 
     zlib's Adler-32 starts with ``A = 1 + sum(bytes) mod 65521``, which is the exact sum for runs
     of at most 256 bytes (256 * 255 < 65521); three C calls cost a fifth of ``sum()`` over the
-    block, which was a third of the reader's time (ten headers per sample)."""
+    block, which was a third of the reader's time (a header per member)."""
     return (
         (zlib.adler32(block[:148]) & 0xFFFF)
         + (zlib.adler32(block[156:356]) & 0xFFFF)
@@ -122,9 +122,10 @@ def iter_tar(stream: IO[bytes]) -> Iterator[RawSample]:
 
     A small USTAR reader (regular files, GNU long names and pax ``path`` records), written by hand
     because the field's readers all go through ``tarfile``: webdataset's ``tar_file_iterator`` +
-    ``group_by_keys`` take 280 us of CPU per sample on the build job's shards (ten members with
-    their pax headers each), this reader 29 us; swapped into the loader, webdataset's iteration
-    raised the whole per-sample cost from 421 to 673 us (1.6x; benchmarks/RESULTS.md, Loader).
+    ``group_by_keys`` take 140 us of CPU per sample on the build job's shards (five members), this
+    reader 16 us; swapped into the loader, webdataset's iteration raised the whole per-sample cost
+    from 358 to 534 us (1.5x; with the earlier shards' per-member pax headers 421 to 673 us;
+    benchmarks/RESULTS.md, Loader).
     It also knows, at damage, whether the sample in hand is complete (``group_by_keys`` cannot).
 
     A damaged header (checksum), a member that ends early or a cut archive raise
