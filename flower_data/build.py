@@ -2,49 +2,55 @@
 
     plan_tasks      manifest ──► BuildTask per ReadSlice (one source file / episode range each)
     stats_task      BuildTask ──► StatsPart: RunningStats of actions and proprio after
-                    standardisation, the episodes kept and every Skip with its reason
+                    standardisation, the episodes kept (index, length) and every Skip with its reason
     merge_stats     StatsParts of a dataset, in plan order ──► DatasetStats (exact merge)
     assign_shards   DatasetStats ──► WritePlan per task: its fixed range of global shard indices,
-                    the skip list, the normalisation bounds and a fingerprint of all of it
-    write_task      WritePlan ──► shards + a completion record (TaskRecord), or the record of an
-                    earlier run when it and its shards verify (resume)
+                    the episodes to write, the normalisation bounds and a fingerprint of all of it
+    write_task      WritePlan ──► shards + a completion record (TaskRecord) with the write pass's
+                    own skips, or the record of an earlier run when it and its shards verify (resume)
 
-Skips are decided once, in the statistics pass, and handed to the write pass: an episode is
-either in the statistics and the shards, or in neither. Images are checked once, in the statistics
-pass, by decoding every frame in JPEG draft mode (1/8 scale: the whole entropy stream is read, so a
-truncated or garbled frame fails, at a fraction of a full decode's cost): by the reader where it
-verifies frames itself (an RLDS source with ``verify_images`` on, the default, which also checks
-each frame's size), else by ``check_frame`` here. The write pass reads with the reader's check
-off (``_NO_VERIFY``; its full decode would catch any damage anyway) and treats any new failure as
-an error of the build, not a skip.
+The statistics pass reads no pixels: it reads with ``images=False`` (an RLDS reader then leaves the
+image features out of the parse) and standardises with the entry's image mapping left out, so it
+decides every check that does not need the frames (the reader's record checks, missing keys, shapes,
+NaN actions or proprio, too short, a transform's filters). The frames are looked at once, in the
+write pass, which decodes every one of them anyway (decode, resize, JPEG): a frame that does not
+decode, or whose size differs from the one the source declares, makes its episode a ``Skip``
+(``undecodable_image``, naming dataset, episode, field and step), as does any other check that needs
+the image fields (an absent image field, a frame count that differs from the action count). An
+episode is decided as a whole before any of its samples goes into a shard, so a shard never holds
+part of a skipped episode. Consequence: the normalisation statistics cover the episodes whose
+actions and state are valid, including the few a bad frame drops later; their actions are fine, so
+the bounds stay sound, and the shard names and statistics are known before the write pass starts.
 
 Sources are opened once per worker process and dataset (``_source``): Ray reuses a worker for many
-tasks, so a TFDS builder, its parse spec and TensorFlow itself are set up once, not per task.
+tasks, so a TFDS builder, its parse spec and TensorFlow itself are set up once, not per task. Both
+passes use the same source, with the reader's own frame check off (``_NO_VERIFY``): the statistics
+pass reads no frames, and the write pass's full decode is the check.
 
-Everything a task writes is a pure function of its inputs: the shard bytes, the shard names (the
-driver assigns each task its shard indices before the write pass) and the records, which carry
-no timestamps. Timings live only in report.md.
+Everything a task writes is a pure function of its inputs (skips included: each is decided by the
+input data alone): the shard bytes, the shard names (the driver assigns each task its range of shard
+indices before the write pass) and the records, which carry no timestamps. Timings live only in
+report.md.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import os
 import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from flower_data.action_spaces import ActionSpace
+from flower_data.build_frames import declared_frame_sizes, encode_frames
 from flower_data.chunking import chunk_actions
-from flower_data.episode import Episode, EpisodeError, RawEpisode, ReadSlice, Skip
-from flower_data.images import resize_encode
+from flower_data.episode import Episode, EpisodeError, ReadSlice, Skip
 from flower_data.manifest import DatasetEntry, Manifest
 from flower_data.normalize import normalize
 from flower_data.shards import ShardInfo, ShardSample, shard_name, verify_shard, write_shard
@@ -53,7 +59,7 @@ from flower_data.standardize import standardize
 from flower_data.stats import ArrayStats, RunningStats
 
 #: Bumped whenever the bytes a task writes would change for the same inputs (invalidates resume).
-BUILD_FORMAT = 1
+BUILD_FORMAT = 2
 #: Bins of the per-dimension histograms of normalised actions in the report.
 HIST_EDGES = np.linspace(-1.0, 1.0, 41)
 #: Folder (under the output) for per-task records: statistics parts and completion records.
@@ -133,21 +139,20 @@ def _atomic_write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
-#: Source options that turn a reader's own frame check off, by format (for the write pass: see the module docstring).
+#: Source options that turn a reader's own frame check off, by format (see the module docstring).
 _NO_VERIFY: dict[str, dict[str, Any]] = {"rlds": {"verify_images": False}}
 #: Sources opened by this process: (reader class, dataset, format, path, split, options) -> Source.
 _SOURCES: dict[tuple[Any, ...], Source] = {}
 _MAX_SOURCES = 16
 
 
-def _source(entry: DatasetEntry, *, verify: bool = True) -> Source:
-    """The entry's source, opened once per process (``verify=False``: without the reader's frame check)."""
+def _source(entry: DatasetEntry) -> Source:
+    """The entry's source, opened once per process, without the reader's own frame check."""
     from flower_data.sources import READERS
 
     src = entry.source
     options = dict(src.options)
-    if not verify:
-        options.update(_NO_VERIFY.get(src.format, {}))
+    options.update(_NO_VERIFY.get(src.format, {}))
     key = (READERS.get(src.format), entry.name, src.format, src.path, src.split, json.dumps(options, sort_keys=True))
     if key not in _SOURCES:
         if len(_SOURCES) >= _MAX_SOURCES:
@@ -194,57 +199,19 @@ def stats_fingerprint(ctx: BuildContext, task: BuildTask) -> str:
 # ---------------------------------------------------------------- statistics pass
 
 
-def check_frame(frame: bytes | np.ndarray) -> str | None:
-    """None if the frame decodes as an RGB(able) image, else why not. Encoded frames are decoded in
-    JPEG draft mode (about 1/8 of the pixels), which still reads the whole compressed stream."""
-    if isinstance(frame, np.ndarray):
-        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[-1] != 3:
-            return f"expected uint8 [H, W, 3] pixels, got {frame.dtype} {list(frame.shape)}"
-        return None
-    from PIL import Image
-
-    try:
-        with Image.open(io.BytesIO(frame)) as im:
-            im.draft("RGB", (max(1, im.width // 8), max(1, im.height // 8)))
-            im.load()
-    except Exception as e:  # PIL raises many types for bad bytes; all mean "cannot decode"
-        return f"{type(e).__name__}: {e}"
-    return None
-
-
-def _check_images(ep: Episode, entry: DatasetEntry, *, encoded: bool) -> None:
-    """Check every frame; encoded ones only with ``encoded`` (else the reader checked those bytes already)."""
-    for view, frames in ep.images.items():
-        for t, frame in enumerate(frames):
-            if not encoded and not isinstance(frame, np.ndarray):
-                continue
-            why = check_frame(frame)
-            if why is not None:
-                key = entry.images.get(view, view)
-                raise EpisodeError(ep.dataset, ep.episode_id, key, "undecodable_image", f"frame {t}: {why}")
-
-
-def _episodes(
-    ctx: BuildContext, task: BuildTask, *, check_images: bool
-) -> Iterator[tuple[RawEpisode | Skip, Episode | Skip]]:
-    """The task's episodes standardised, or the Skip that replaced each. ``check_images``: the statistics
-    pass (every frame is checked once: by the reader if it verifies frames itself, else here);
-    otherwise the write pass (no draft-mode check at all: its full decode fails loudly instead)."""
+def _stats_episodes(ctx: BuildContext, task: BuildTask) -> Iterator[Episode | Skip]:
+    """The task's episodes standardised without their image fields, or the Skip that replaced each."""
     entry, space = ctx.entry(task.dataset), ctx.space(task.dataset)
-    src = _source(entry, verify=check_images)
-    reader_checked = bool(getattr(src, "verify_images", False))
-    for raw in src.read(task.part, images=True, errors="skip"):
+    # Without the image mapping, standardisation neither asks for the (unread) frames nor checks them.
+    no_images = replace(entry, images={})
+    for raw in _source(entry).read(task.part, images=False, errors="skip"):
         if isinstance(raw, Skip):
-            yield raw, raw
+            yield raw
             continue
         try:
-            ep = standardize(raw, entry, space)
-            if check_images:
-                _check_images(ep, entry, encoded=not reader_checked)
+            yield standardize(raw, no_images, space)
         except EpisodeError as e:
-            yield raw, e.to_skip(raw.index)
-            continue
-        yield raw, ep
+            yield e.to_skip(raw.index)
 
 
 def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
@@ -259,7 +226,7 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
     proprio: RunningStats | None = None
     kept: list[list[int]] = []  # [episode index, length]
     skips: list[dict[str, Any]] = []
-    for _, ep in _episodes(ctx, task, check_images=True):
+    for ep in _stats_episodes(ctx, task):
         if isinstance(ep, Skip):
             skips.append(asdict(ep))
             continue
@@ -285,7 +252,7 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
 
 @dataclass(kw_only=True)
 class DatasetStats:
-    """A dataset's statistics pass, merged on the driver in plan order."""
+    """A dataset's statistics pass merged on the driver in plan order, then what its write pass dropped."""
 
     dataset: str
     """Manifest name."""
@@ -294,15 +261,17 @@ class DatasetStats:
     proprio: RunningStats | None = None
     """Merged proprio statistics, None where the dataset has none."""
     episodes: int = 0
-    """Episodes kept."""
+    """Episodes the statistics pass kept (the statistics' ``num_trajectories``)."""
     samples: int = 0
-    """Samples (= transitions) kept."""
-    task_samples: dict[int, int] = field(default_factory=dict)
-    """Task ordinal -> samples it will write."""
-    task_skips: dict[int, list[int]] = field(default_factory=dict)
-    """Task ordinal -> skipped episode indices."""
-    skips: list[Skip] = field(default_factory=list)
-    """Every skip, in plan order."""
+    """Samples (= transitions) the statistics pass kept (the statistics' ``num_transitions``)."""
+    task_episodes: dict[int, list[list[int]]] = field(default_factory=dict)
+    """Task ordinal -> [episode index, length] of every episode the statistics pass kept."""
+    task_skips: dict[int, list[Skip]] = field(default_factory=dict)
+    """Task ordinal -> skips of both passes (the write pass's added by ``add_written``)."""
+    written_episodes: int | None = None
+    """Episodes in the shards (None before the write pass)."""
+    written_samples: int | None = None
+    """Samples in the shards (None before the write pass)."""
 
     def add(self, ordinal: int, part: Mapping[str, Any]) -> None:
         """Merge the next part; callers add parts in plan order so the floating-point result is fixed."""
@@ -312,11 +281,26 @@ class DatasetStats:
             p = RunningStats.from_dict(part["proprio"])
             self.proprio = p if self.proprio is None else self.proprio.merge(p)
         self.episodes += len(part["episodes"])
-        n = sum(length for _, length in part["episodes"])
-        self.samples += n
-        self.task_samples[ordinal] = n
-        self.task_skips[ordinal] = sorted(int(s["index"]) for s in part["skips"])
-        self.skips.extend(Skip(**s) for s in part["skips"])
+        self.samples += sum(length for _, length in part["episodes"])
+        self.task_episodes[ordinal] = [[int(i), int(n)] for i, n in part["episodes"]]
+        self.task_skips[ordinal] = [Skip(**s) for s in part["skips"]]
+
+    def add_written(self, ordinal: int, record: Mapping[str, Any]) -> None:
+        """Count one write task's record (any order): its episodes, samples and its own skips."""
+        self.written_episodes = (self.written_episodes or 0) + int(record["episodes"])
+        self.written_samples = (self.written_samples or 0) + int(record["samples"])
+        skips = self.task_skips.setdefault(ordinal, []) + [Skip(**s) for s in record["skips"]]
+        self.task_skips[ordinal] = sorted(skips, key=lambda s: s.index)
+
+    @property
+    def skips(self) -> list[Skip]:
+        """Every skip, in plan order (by task, then episode)."""
+        return [s for o in sorted(self.task_skips) for s in self.task_skips[o]]
+
+    @property
+    def usable_episodes(self) -> int:
+        """Episodes that made it so far: into the shards after the write pass, else past the statistics pass."""
+        return self.episodes if self.written_episodes is None else self.written_episodes
 
     def skip_counts(self) -> dict[str, int]:
         counts: dict[str, int] = {}
@@ -326,9 +310,10 @@ class DatasetStats:
 
 
 def check_skips(all_stats: Sequence[DatasetStats], *, strict: bool) -> None:
-    """Fail on an all-bad dataset always, and on any skip with ``strict``; messages name the dataset."""
+    """Fail on an all-bad dataset always, and on any skip with ``strict``; messages name the dataset.
+    Called after the statistics pass and again after the write pass (which adds its own skips)."""
     for ds in all_stats:
-        if ds.episodes == 0:
+        if ds.usable_episodes == 0:
             counts = ds.skip_counts()
             first = f"; first: {ds.skips[0].message()}" if ds.skips else ""
             raise BuildError(
@@ -359,11 +344,10 @@ class WritePlan:
     first_shard: int
     """Global index (within the dataset) of the task's first shard."""
     num_shards: int
-    """Shards it writes: ceil(samples / shard_size)."""
-    samples: int
-    """Samples the statistics pass counted; the write pass must produce exactly these."""
-    skip: tuple[int, ...]
-    """Episode indices the statistics pass skipped."""
+    """Shard indices reserved for it: ceil(samples / shard_size). It writes that many, or fewer where
+    the write pass skips episodes (then the last indices of its range stay unused)."""
+    episodes: tuple[tuple[int, int], ...]
+    """(index, length) of the episodes the statistics pass kept, in read order: the ones to write."""
     action_norm: Mapping[str, list[Any]]
     """q01, q99, mask of the actions."""
     proprio_norm: Mapping[str, list[Any]] | None
@@ -371,9 +355,17 @@ class WritePlan:
     fingerprint: str
     """Digest of all inputs of the task's output bytes."""
 
-    def shard_names(self) -> list[str]:
+    @property
+    def samples(self) -> int:
+        """Samples the statistics pass counted: the most the write pass can produce."""
+        return sum(n for _, n in self.episodes)
+
+    def shard_names(self, count: int | None = None) -> list[str]:
+        """Names of the first ``count`` (default all) of the task's shard indices."""
         split = self.task.part.split
-        return [shard_name(self.task.dataset, split, self.first_shard + i) for i in range(self.num_shards)]
+        k = self.num_shards if count is None else count
+        assert 0 <= k <= self.num_shards
+        return [shard_name(self.task.dataset, split, self.first_shard + i) for i in range(k)]
 
 
 def assign_shards(ctx: BuildContext, tasks: Sequence[BuildTask], ds: DatasetStats) -> list[WritePlan]:
@@ -386,20 +378,20 @@ def assign_shards(ctx: BuildContext, tasks: Sequence[BuildTask], ds: DatasetStat
     plans: list[WritePlan] = []
     next_shard = 0
     for t in sorted(tasks, key=lambda t: t.ordinal):
-        n = ds.task_samples[t.ordinal]
-        k = math.ceil(n / o.shard_size)
+        episodes = tuple((int(i), int(n)) for i, n in ds.task_episodes[t.ordinal])
+        k = math.ceil(sum(n for _, n in episodes) / o.shard_size)
         fp = _digest(
             {
                 "stats": stats_fingerprint(ctx, t),
                 "first_shard": next_shard,
                 "num_shards": k,
-                "samples": n,
-                "skip": ds.task_skips[t.ordinal],
+                "episodes": episodes,
                 "action_norm": action_norm,
                 "proprio_norm": proprio_norm,
                 "chunk_length": ctx.manifest.chunk_length,
                 "image_size": list(ctx.manifest.image_size),
                 "jpeg_quality": o.jpeg_quality,
+                "shard_size": o.shard_size,
                 "seed": o.seed,
                 "robot_type": ctx.entry(t.dataset).robot_type,
                 "control_hz": ctx.entry(t.dataset).control_hz,
@@ -410,8 +402,7 @@ def assign_shards(ctx: BuildContext, tasks: Sequence[BuildTask], ds: DatasetStat
                 task=t,
                 first_shard=next_shard,
                 num_shards=k,
-                samples=n,
-                skip=tuple(ds.task_skips[t.ordinal]),
+                episodes=episodes,
                 action_norm=action_norm,
                 proprio_norm=proprio_norm,
                 fingerprint=fp,
@@ -442,9 +433,14 @@ def _arr(bounds: Mapping[str, list[Any]]) -> tuple[np.ndarray, np.ndarray, np.nd
     return a["q01"], a["q99"], a["mask"]
 
 
-def episode_samples(ctx: BuildContext, plan: WritePlan, ep: Episode) -> list[ShardSample]:
-    """The samples of one standardised episode: one per step (chunk, mask, proprio, images, meta)."""
+def episode_samples(
+    ctx: BuildContext, plan: WritePlan, ep: Episode, declared: Mapping[str, tuple[int, int]] | None = None
+) -> list[ShardSample]:
+    """The samples of one standardised episode: one per step (chunk, mask, proprio, images, meta).
+    Frames are encoded first, so a bad one (``EpisodeError``) rejects the episode before any sample exists."""
     entry, space, m = ctx.entry(ep.dataset), ctx.space(ep.dataset), ctx.manifest
+    size = (int(m.image_size[0]), int(m.image_size[1]))
+    jpegs = encode_frames(ep, entry, declared or {}, size, ctx.options.jpeg_quality)
     chunks, valid = chunk_actions(ep.actions.astype(np.float64), m.chunk_length, space.pad_repeat_mask())
     q01, q99, mask = _arr(plan.action_norm)
     actions = normalize(chunks, q01, q99, mask).astype(np.float32)
@@ -452,9 +448,6 @@ def episode_samples(ctx: BuildContext, plan: WritePlan, ep: Episode) -> list[Sha
     if ep.proprio is not None and plan.proprio_norm is not None:
         pq01, pq99, pmask = _arr(plan.proprio_norm)
         proprio = normalize(ep.proprio.astype(np.float64), pq01, pq99, pmask).astype(np.float32)
-    size = (int(m.image_size[0]), int(m.image_size[1]))
-    quality = ctx.options.jpeg_quality
-    jpegs = {view: [resize_encode(f, size, quality) for f in frames] for view, frames in ep.images.items()}
     out: list[ShardSample] = []
     for t in range(ep.length):
         out.append(
@@ -486,48 +479,66 @@ def sample_order(seed: int, dataset: str, ordinal: int, n: int) -> np.ndarray:
 
 
 def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
-    """Write the task's shards and its completion record; reuse an earlier run's if they verify."""
+    """Write the task's shards and its completion record; reuse an earlier run's if they verify.
+
+    Every episode the statistics pass kept is read with its frames, standardised and encoded; one
+    that fails now (a frame that does not decode or has the wrong size, an absent image field, a
+    frame count that does not match) is a Skip in the record and contributes no sample."""
     out = ctx.options.output
     rec = finished_record(out, plan)
     if rec is not None:
         return {**rec, "reused": True}
     task = plan.task
-    skip = set(plan.skip)
+    entry, space = ctx.entry(task.dataset), ctx.space(task.dataset)
+    src = _source(entry)
+    declared = declared_frame_sizes(src, entry)
+    lengths = dict(plan.episodes)
     samples: list[ShardSample] = []
-    hist = np.zeros((ctx.space(task.dataset).dim, len(HIST_EDGES) - 1), dtype=np.int64)
-    episodes = 0
-    for raw, ep in _episodes(ctx, task, check_images=False):
-        index = raw.index
-        if index in skip:
+    skips: list[Skip] = []
+    hist = np.zeros((space.dim, len(HIST_EDGES) - 1), dtype=np.int64)
+    seen: list[int] = []
+    for raw in src.read(task.part, images=True, errors="skip"):
+        if raw.index not in lengths:
+            continue  # skipped by the statistics pass
+        seen.append(raw.index)
+        if isinstance(raw, Skip):
+            skips.append(raw)
             continue
-        if isinstance(ep, Skip):
-            # The statistics pass kept this episode: the data changed or a check is not deterministic.
-            raise RuntimeError(f"{task.part.label()}: episode kept by the statistics pass now fails: {ep.message()}")
         try:
-            new = episode_samples(ctx, plan, ep)
-        except Exception as e:
-            raise RuntimeError(f"{task.part.label()}: episode {ep.episode_id} failed in the write pass: {e}") from e
+            ep = standardize(raw, entry, space)
+            new = episode_samples(ctx, plan, ep, declared)
+        except EpisodeError as e:
+            skips.append(e.to_skip(raw.index))
+            continue
+        if ep.length != lengths[raw.index]:
+            # The statistics pass standardised the same record to another length: the data changed under us.
+            raise RuntimeError(
+                f"{task.part.label()}: episode {ep.episode_id} has {ep.length} steps in the write pass, "
+                f"{lengths[raw.index]} in the statistics pass"
+            )
         first = np.clip(np.stack([s.actions[0] for s in new]), -1.0, 1.0)
         for d in range(hist.shape[0]):
             hist[d] += np.histogram(first[:, d], bins=HIST_EDGES)[0]
         samples.extend(new)
-        episodes += 1
-    if len(samples) != plan.samples:
+    if seen != [i for i, _ in plan.episodes]:
         raise RuntimeError(
-            f"{task.part.label()}: the write pass made {len(samples)} samples, the statistics pass counted {plan.samples}"
+            f"{task.part.label()}: the write pass read episodes {seen}, the statistics pass kept {list(lengths)}"
         )
+    # Fewer samples than planned (skips) fill fewer shards: the first ceil(n / shard_size) of the range.
+    k = math.ceil(len(samples) / ctx.options.shard_size)
     order = sample_order(ctx.options.seed, task.dataset, task.ordinal, len(samples))
     shards: list[dict[str, Any]] = []
-    for name, idx in zip(plan.shard_names(), np.array_split(order, plan.num_shards), strict=True):
+    for name, idx in zip(plan.shard_names(k), np.array_split(order, k) if k else [], strict=True):
         info = write_shard(Path(out) / name, (samples[i] for i in idx), name=name)
         shards.append(info.to_dict())
     rec = {
         "fingerprint": plan.fingerprint,
         "task_id": task.task_id,
         "dataset": task.dataset,
-        "episodes": episodes,
+        "episodes": len(plan.episodes) - len(skips),
         "samples": len(samples),
         "shards": shards,
+        "skips": [asdict(s) for s in skips],
         "hist": hist.tolist(),
     }
     _atomic_write_json(record_path(out, task), rec)

@@ -1,8 +1,9 @@
 """The driver of the soup build: the stages of ``flower_data.build`` in order, on any Executor.
 
-    plan ──► statistics pass ──► skip policy ──► shard assignment ──► write pass ──► outputs
-    (driver)  (tasks, merged in     (driver)        (driver)           (tasks)      (driver)
-               plan order)
+    plan ──► statistics pass ──► skip policy ──► shard assignment ──► write pass ──► skip policy ──► outputs
+    (driver)  (tasks, merged in     (driver)        (driver)           (tasks)       (again: the write
+               plan order;                                             (frames)       pass's own skips)
+               no pixels)
 
 Outputs under ``options.output``: ``soup.json``, ``<dataset>/*.tar``,
 ``<dataset>/dataset_statistics.json``, ``report.md``, ``plots/*.png`` and ``_build/`` (per-task
@@ -190,6 +191,7 @@ def run_build(
     phases["statistics"] = time.perf_counter() - t_start - sum(phases.values())
     for i, rec in executor.map(timed_write_task, ctx, plans, "write"):
         records[i] = rec
+        merged[plans[i].task.dataset].add_written(plans[i].task.ordinal, rec)
         peak_rss = max(peak_rss, int(rec.get("peak_rss_kib", 0)))
         cpu += float(rec.get("cpu_seconds", 0.0))
         pids.add(int(rec.get("pid", 0)))
@@ -197,6 +199,9 @@ def run_build(
     reused = sum(1 for r in records.values() if r.get("reused"))
     if reused:
         log(f"write: {reused} of {len(plans)} tasks reused from an earlier run (their shards verified)")
+    # The write pass decodes the frames: an episode with a bad one is a skip like any other (--strict
+    # fails on it, a dataset left with nothing fails). soup.json is not written then.
+    check_skips([merged[n] for n in names], strict=options.strict)
 
     phases["write"] = time.perf_counter() - t_start - sum(phases.values())
     spaces = [manifest.action_spaces[s] for s in manifest.used_action_spaces()]
@@ -208,11 +213,11 @@ def run_build(
         mine = [(p, records[i]) for i, p in enumerate(plans) if p.task.dataset == n]
         shards = [ShardInfo.from_dict(s) for _, r in mine for s in r["shards"]]
         samples = sum(s.samples for s in shards)
-        if samples != ds.samples:
-            raise RuntimeError(
-                f"dataset {n!r}: shards hold {samples} samples, the statistics pass counted {ds.samples}"
-            )
-        assert ds.action is not None
+        if samples != ds.written_samples:
+            raise RuntimeError(f"dataset {n!r}: shards hold {samples} samples, the write records {ds.written_samples}")
+        assert ds.action is not None and ds.written_episodes is not None
+        # Over the statistics pass's episodes (valid actions and state), which include any the write
+        # pass then dropped for a bad frame: num_trajectories/num_transitions may exceed episodes/samples.
         statistics = DatasetStatistics.from_running(
             action=ds.action, action_mask=space.norm_mask(), proprio=ds.proprio, num_trajectories=ds.episodes
         )
@@ -227,7 +232,7 @@ def run_build(
                 robot_type=entry.robot_type,
                 action_space=entry.action_space,
                 control_hz=float(entry.control_hz),
-                episodes=ds.episodes,
+                episodes=ds.written_episodes,
                 samples=samples,
                 shards=tuple(shards),
                 statistics=statistics,
@@ -253,7 +258,7 @@ def run_build(
         )
         size = sum(s.bytes for s in shards)
         log(
-            f"{n}: {ds.episodes} episodes, {samples} samples, {len(shards)} shards, {size / 1e6:.1f} MB, "
+            f"{n}: {ds.written_episodes} episodes, {samples} samples, {len(shards)} shards, {size / 1e6:.1f} MB, "
             f"skipped {sum(ds.skip_counts().values())} {ds.skip_counts() or ''}".rstrip()
         )
 

@@ -78,6 +78,10 @@ def render_markdown(
         lines += [
             f"### {d.name}",
             "",
+            f"Over {d.statistics.num_trajectories} episodes, {d.statistics.num_transitions} transitions: every "
+            "episode whose actions and state are valid (the statistics pass reads no frames, so this includes "
+            "any the write pass dropped for a bad frame).",
+            "",
             "| dim | normalised | min | q01 | mean | std | q99 | max |",
             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]

@@ -11,22 +11,29 @@ import hashlib
 import io
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from PIL import Image
 
 from flower_data.episode import RawEpisode, ReadSlice, Skip
+from flower_data.sources._common import StepSpec
 
+#: Size of every fake frame (the size FakeSource declares).
+FRAME_H, FRAME_W = 24, 32
 FAKE_DATA: dict[str, list[RawEpisode]] = {}
 
 
 class FakeSource:
-    """A Source over ``FAKE_DATA[path]``; plans slices of at most n episodes."""
+    """A Source over ``FAKE_DATA[path]``; plans slices of at most n episodes. Like the RLDS reader it
+    declares its frame size (``step_specs``) and leaves image fields out with ``images=False``."""
+
+    reads: ClassVar[list[tuple[str, bool]]] = []  # (slice label, images) of every read, to check what each pass reads
 
     def __init__(self, dataset: str, path: str, split: str, options: Any) -> None:
         self.dataset, self.path, self.split = dataset, path, split
         self.episodes = FAKE_DATA[path]
+        self.step_specs = {"image": StepSpec(kind="image", shape=(FRAME_H, FRAME_W, 3))}
 
     def step_keys(self) -> set[str]:
         return set(self.episodes[0].steps)
@@ -49,7 +56,13 @@ class FakeSource:
         ]
 
     def read(self, part: ReadSlice, *, images: bool = True, errors: str = "raise") -> Iterator[RawEpisode | Skip]:
-        yield from self.episodes[part.start : part.stop]
+        FakeSource.reads.append((part.label(), images))
+        for ep in self.episodes[part.start : part.stop]:
+            if images:
+                yield ep
+            else:
+                steps = {k: v for k, v in ep.steps.items() if k != "image"}
+                yield RawEpisode(dataset=ep.dataset, index=ep.index, episode_id=ep.episode_id, steps=steps)
 
 
 def jpeg(img: np.ndarray) -> bytes:
@@ -82,7 +95,7 @@ def make_episode(
     a = rng.normal(0, 1, size=(length, dim)).astype(np.float32)
     a[:, 1] = 0.25  # a constant dim: must map to 0
     a[:, gripper] = (rng.uniform(size=length) > 0.5).astype(np.float32)
-    frames = [frame(rng, 24, 32) for _ in range(length)]
+    frames = [frame(rng, FRAME_H, FRAME_W) for _ in range(length)]
     steps: dict[str, Any] = {
         "image": [jpeg(f) for f in frames] if encoded else np.stack(frames),
         "action": a,
@@ -96,6 +109,10 @@ def make_episode(
         del steps["action"]
     elif bad == "undecodable_image":
         steps["image"][length - 1] = steps["image"][length - 1][: len(steps["image"][length - 1]) // 3]
+    elif bad == "wrong_size_image":
+        steps["image"][0] = jpeg(frame(rng, FRAME_H + 2, FRAME_W))
+    elif bad == "missing_image":
+        del steps["image"]
     elif bad == "too_short":
         steps = {k: v[:1] for k, v in steps.items()}
     return RawEpisode(dataset=dataset, index=index, episode_id=f"{dataset} #{index}", steps=steps)

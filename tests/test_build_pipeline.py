@@ -12,14 +12,17 @@ import pytest
 from build_helpers import FAKE_DATA, FakeSource, fake_soup, ref_chunks, ref_normalize, tree_digest
 from PIL import Image
 
-from flower_data.build import BuildError, BuildOptions, LocalExecutor, check_frame, in_order, sample_order
+from flower_data.build import BuildError, BuildOptions, LocalExecutor, in_order, sample_order
 from flower_data.build_driver import run_build
+from flower_data.build_frames import jpeg_size
 from flower_data.manifest import load_manifest
 from flower_data.shards import read_shard
 from flower_data.soup import load_soup
 from flower_data.sources import READERS
 
 BAD = {2: "nan_action", 5: "missing_key", 7: "undecodable_image", 9: "too_short"}
+#: Found only by the write pass, which decodes the frames (the statistics pass reads none).
+BAD_FRAMES = {3: "missing_image", 7: "undecodable_image", 11: "wrong_size_image"}
 
 
 @pytest.fixture(autouse=True)
@@ -34,8 +37,13 @@ def build(tmp: Path, out: str, **kw: object) -> object:
 
 
 def test_every_sample_matches_numpy_reference(tmp_path: Path) -> None:
-    fake_soup(tmp_path, bad=BAD)
+    fake_soup(tmp_path, bad={**BAD, **BAD_FRAMES})
+    FakeSource.reads.clear()
     build(tmp_path, "soup")
+    # The statistics pass reads every slice without images, the write pass with them.
+    assert sorted(FakeSource.reads) == sorted(
+        {(label, flag) for label, _ in FakeSource.reads for flag in (False, True)}
+    )
     soup = load_soup(tmp_path / "soup")
     assert [d.name for d in soup.datasets] == ["arm_a", "arm_b"]
     assert [s.name for s in soup.action_spaces] == ["eef_delta", "joint_pos"]  # order of first use
@@ -43,10 +51,13 @@ def test_every_sample_matches_numpy_reference(tmp_path: Path) -> None:
     H = soup.chunk_length
     for d in soup.datasets:
         raw = {e.index: e for e in FAKE_DATA[str(tmp_path / ("src_a" if d.name == "arm_a" else "src_b"))]}
-        good = {i: e for i, e in raw.items() if i not in BAD or d.name != "arm_a"}
+        # The statistics cover every episode with valid actions and state (frames are not looked at);
+        # the shards hold those whose frames decode too.
+        in_stats = {i: e for i, e in raw.items() if d.name != "arm_a" or i in BAD_FRAMES or i not in BAD}
+        good = {i: e for i, e in in_stats.items() if d.name != "arm_a" or i not in BAD_FRAMES}
         space = soup.action_space(d.action_space)
         # Statistics: exact moments, quantiles within 0.1% of the range, over all kept transitions.
-        acts = np.concatenate([np.asarray(e.steps["action"], dtype=np.float64) for e in good.values()])
+        acts = np.concatenate([np.asarray(e.steps["action"], dtype=np.float64) for e in in_stats.values()])
         st = d.statistics.action
         np.testing.assert_allclose(st.mean, acts.mean(0), rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(st.std, acts.std(0), rtol=1e-9, atol=1e-12)
@@ -54,8 +65,11 @@ def test_every_sample_matches_numpy_reference(tmp_path: Path) -> None:
         assert np.all(np.abs(np.asarray(st.q01) - np.quantile(acts, 0.01, axis=0)) <= 1e-3 * rng_ + 1e-12)
         assert np.all(np.abs(np.asarray(st.q99) - np.quantile(acts, 0.99, axis=0)) <= 1e-3 * rng_ + 1e-12)
         assert list(st.mask) == [i not in space.gripper for i in range(space.dim)]
-        assert d.statistics.num_trajectories == d.episodes == len(good)
-        assert d.statistics.num_transitions == d.samples == len(acts)
+        assert d.statistics.num_trajectories == len(in_stats) and d.episodes == len(good)
+        assert d.statistics.num_transitions == len(acts)
+        assert d.samples == sum(len(e.steps["action"]) for e in good.values())
+        if d.name == "arm_a":
+            assert d.episodes < d.statistics.num_trajectories and d.samples < d.statistics.num_transitions
         q01, q99 = np.float32(st.q01), np.float32(st.q99)
         repeat = np.array([space.kind == "absolute" or i in space.gripper for i in range(space.dim)])
         seen: dict[int, set[int]] = {}
@@ -67,6 +81,7 @@ def test_every_sample_matches_numpy_reference(tmp_path: Path) -> None:
                 ep, t = int(s.meta["episode"]), int(s.meta["step"])
                 episodes_in_shard.add(ep)
                 seen.setdefault(ep, set()).add(t)
+                assert ep in good  # never a sample of an episode skipped for its frames
                 a = np.asarray(good[ep].steps["action"], dtype=np.float64)
                 chunk, valid = ref_chunks(a, H, repeat)
                 want = ref_normalize(chunk[t], q01, q99, np.asarray(st.mask))
@@ -105,12 +120,18 @@ def test_every_sample_matches_numpy_reference(tmp_path: Path) -> None:
             assert info.samples == sum(1 for _ in read_shard(tmp_path / "soup" / info.name))
         assert total == d.samples
         assert seen == {i: set(range(len(np.asarray(e.steps["action"])))) for i, e in good.items()}
-    assert dict(soup.datasets[0].skipped) == {"missing_key": 1, "nan_action": 1, "too_short": 1, "undecodable_image": 1}
+    assert dict(soup.datasets[0].skipped) == {"missing_key": 2, "nan_action": 1, "too_short": 1, "undecodable_image": 2}
     assert dict(soup.datasets[1].skipped) == {}
     ovla = json.loads((tmp_path / "soup" / "arm_a" / "dataset_statistics.json").read_text())
     assert set(ovla["arm_a"]) == {"action", "proprio", "num_transitions", "num_trajectories"}
     report = (tmp_path / "soup" / "report.md").read_text()
-    assert "undecodable_image: 1" in report and "arm_a #7" in report
+    assert "undecodable_image: 2" in report
+    for line in (
+        "episode arm_a #7, field 'image': undecodable_image: step ",
+        "episode arm_a #11, field 'image': undecodable_image: step 0: frame is 32x26 (WxH), the source declares 32x24",
+        "episode arm_a #3, field 'image': missing_key: ",
+    ):
+        assert line in report, line
     assert {p.name for p in (tmp_path / "soup" / "plots").iterdir()} == {
         "actions_arm_a.png",
         "actions_arm_b.png",
@@ -119,7 +140,7 @@ def test_every_sample_matches_numpy_reference(tmp_path: Path) -> None:
 
 
 def test_rebuild_and_resume_are_byte_identical(tmp_path: Path) -> None:
-    fake_soup(tmp_path, bad=BAD)
+    fake_soup(tmp_path, bad={**BAD, **BAD_FRAMES})  # skips of both passes
     build(tmp_path, "a")
     ref = tree_digest(tmp_path / "a")
     assert any(k.endswith(".tar") for k in ref) and "soup.json" in ref
@@ -148,21 +169,48 @@ def test_strict_fails_on_any_skip(tmp_path: Path) -> None:
     assert not (tmp_path / "soup" / "soup.json").exists()
 
 
+def test_strict_fails_on_a_frame_found_bad_in_the_write_pass(tmp_path: Path) -> None:
+    fake_soup(tmp_path, bad={7: "undecodable_image"})
+    with pytest.raises(
+        BuildError, match=r"(?s)--strict: 1 episode.*arm_a #7, field 'image': undecodable_image: step \d+"
+    ):
+        build(tmp_path, "soup", strict=True)
+    assert not (tmp_path / "soup" / "soup.json").exists()
+    # Without --strict the same folder then completes (the finished write tasks are reused) and counts it.
+    build(tmp_path, "soup")
+    assert dict(load_soup(tmp_path / "soup").datasets[0].skipped) == {"undecodable_image": 1}
+
+
+def test_dataset_whose_every_episode_has_a_bad_frame_fails(tmp_path: Path) -> None:
+    fake_soup(tmp_path, bad=dict.fromkeys(range(14), "undecodable_image"))
+    with pytest.raises(
+        BuildError, match=r"dataset 'arm_a': no usable episodes \(14 skipped: \{'undecodable_image': 14\}\)"
+    ):
+        build(tmp_path, "soup")
+    assert not (tmp_path / "soup" / "soup.json").exists()
+
+
 def test_all_bad_dataset_fails_naming_it(tmp_path: Path) -> None:
     fake_soup(tmp_path, all_bad_b=True)
     with pytest.raises(BuildError, match=r"dataset 'arm_b': no usable episodes \(6 skipped: \{'nan_action': 6\}\)"):
         build(tmp_path, "soup")
 
 
-def test_check_frame_and_order_helpers() -> None:
+def test_jpeg_size_and_order_helpers() -> None:
     from build_helpers import frame, jpeg
 
-    good = jpeg(frame(np.random.default_rng(0), 40, 48))
-    assert check_frame(good) is None
-    assert check_frame(good[: len(good) // 2]) is not None
-    assert check_frame(b"not an image") is not None
-    assert check_frame(np.zeros((4, 4, 3), np.uint8)) is None
-    assert check_frame(np.zeros((4, 4), np.uint8)) is not None
+    rng = np.random.default_rng(0)
+    img = Image.fromarray(frame(rng, 40, 48))
+    for kw in ({}, {"progressive": True}, {"exif": b"Exif\x00\x00" + b"\x00" * 64}, {"quality": 50, "subsampling": 0}):
+        buf = io.BytesIO()
+        img.save(buf, format="JPEG", **kw)
+        data = buf.getvalue()
+        assert jpeg_size(data) == (40, 48), kw  # PIL: (w, h) = (48, 40)
+        assert jpeg_size(data[:2]) is None
+    png = io.BytesIO()
+    img.save(png, format="PNG")
+    assert jpeg_size(png.getvalue()) is None and jpeg_size(b"") is None and jpeg_size(b"not an image") is None
+    assert jpeg_size(jpeg(frame(rng, 7, 300))) == (7, 300)
     assert list(in_order([(2, {"x": 2}), (0, {"x": 0}), (1, {"x": 1})])) == [
         (0, {"x": 0}),
         (1, {"x": 1}),
