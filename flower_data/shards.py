@@ -34,10 +34,9 @@ import uuid
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
-import webdataset as wds
 
 #: Fields every sample's ``meta.json`` carries.
 META_FIELDS: tuple[str, ...] = (
@@ -287,11 +286,43 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
+class _HashingWriter:
+    """A write-only file that hashes and counts what goes through it, so the shard's SHA-256 and
+    size are known when the last byte is written (no second read of the file)."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self._f = f
+        self.sha256 = hashlib.sha256()
+        self.size = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        self.sha256.update(data)
+        self.size += len(data)
+        return self._f.write(data)
+
+    def tell(self) -> int:
+        return self.size
+
+
+def _tar_template() -> tarfile.TarInfo:
+    """The fixed metadata every member shares (name and size are set per member)."""
+    ti = tarfile.TarInfo()
+    ti.mtime = _TAR_MTIME
+    ti.mode = _TAR_MODE
+    ti.uname = ti.gname = _TAR_USER
+    return ti
+
+
 def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *, name: str | None = None) -> ShardInfo:
     """Write ``samples`` (in the order given) as one tar at ``path``, atomically.
 
     ``name`` is what the returned :class:`ShardInfo` records (the path relative to the soup folder,
     :func:`shard_name`); it defaults to the file's base name. The same samples give the same bytes.
+
+    The bytes are those of ``webdataset.TarWriter`` with the fixed metadata above (members of a
+    sample in sorted name order; tests/test_shards.py compares the two), written through
+    ``tarfile`` directly: one reused ``TarInfo``, no ``BytesIO`` per member, and the SHA-256 taken
+    while writing instead of re-reading the file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -300,34 +331,54 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
     seen: set[str] = set()
     try:
         with open(tmp, "wb") as f:
-            writer = wds.TarWriter(
-                f,
-                user=_TAR_USER,
-                group=_TAR_USER,
-                mode=_TAR_MODE,
-                mtime=_TAR_MTIME,
-                encoder=False,
-            )
+            out = _HashingWriter(f)
+            # Plain "w" on a file object writes straight to it, the same bytes as TarWriter's "w|" stream.
+            tar = tarfile.open(fileobj=out, mode="w")  # type: ignore[call-overload]  # noqa: SIM115
             try:
+                ti = _tar_template()
                 for s in samples:
                     if s.key in seen:
                         raise ValueError(f"write_shard {path}: sample key {s.key!r} appears twice")
                     seen.add(s.key)
-                    writer.write(encode_sample(s))
+                    members = encode_sample(s)
+                    del members["__key__"]
+                    for member in sorted(members):
+                        data = members[member]
+                        assert isinstance(data, bytes)
+                        ti.name = f"{s.key}.{member}"
+                        ti.size = len(data)
+                        _add_member(tar, ti, data)
                     count += 1
             finally:
-                writer.close()  # also on failure, so the tar stream does not write into a closed file later
+                tar.close()  # also on failure, so the tar stream does not write into a closed file later
             f.flush()
             os.fsync(f.fileno())
         if count == 0:
             raise ValueError(f"write_shard {path}: no samples given; an empty shard is a planning error")
-        size = tmp.stat().st_size
-        digest = sha256_file(tmp)
+        size, digest = out.size, out.sha256.hexdigest()
+        assert size == tmp.stat().st_size
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
     return ShardInfo(name=name if name is not None else path.name, samples=count, bytes=size, sha256=digest)
+
+
+def _add_member(tar: tarfile.TarFile, ti: tarfile.TarInfo, data: bytes) -> None:
+    """``tar.addfile(ti, io.BytesIO(data))`` without the BytesIO, the TarInfo copy, the chunked copy and
+    the member list a writer never reads: the header tarfile builds, the data, the zero padding to
+    the next 512-byte block."""
+    header = ti.tobuf(tar.format, tar.encoding, tar.errors)
+    write = tar.fileobj.write
+    write(header)
+    write(data)
+    pad = -len(data) % tarfile.BLOCKSIZE
+    if pad:
+        write(_ZEROS[:pad])
+    tar.offset += len(header) + len(data) + pad
+
+
+_ZEROS = bytes(tarfile.BLOCKSIZE)
 
 
 def read_shard(path: str | os.PathLike[str]) -> Iterator[ShardSample]:

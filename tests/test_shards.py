@@ -227,3 +227,31 @@ def test_tar_carries_no_per_member_pax_headers(tmp_path) -> None:
     payload = sum(512 + -(-m.size // 512) * 512 for m in members)
     # tarfile closes with two zero blocks and pads the archive to a 10240-byte record.
     assert payload + 1024 <= info.bytes <= -(-(payload + 1024) // 10240) * 10240
+
+
+def test_bytes_equal_webdataset_tarwriter(tmp_path) -> None:
+    """write_shard drives tarfile directly; its bytes are exactly what webdataset's TarWriter writes
+    with the same fixed metadata (so switching writers changed no shard and no sha256)."""
+    samples = [_sample(e, t, proprio=e != 2) for e in (7, 2, 900) for t in range(3)]
+    info = write_shard(tmp_path / "ours.tar", samples)
+    with (
+        open(tmp_path / "wds.tar", "wb") as f,
+        wds.TarWriter(f, user="flower", group="flower", mode=0o444, mtime=0, encoder=False) as w,
+    ):
+        for s in samples:
+            w.write(encode_sample(s))
+    ref = (tmp_path / "wds.tar").read_bytes()
+    assert (tmp_path / "ours.tar").read_bytes() == ref
+    assert info.bytes == len(ref) and info.sha256 == hashlib.sha256(ref).hexdigest()
+
+
+def test_loader_reader_reads_our_shards(tmp_path) -> None:
+    from flower_data.streaming.reader import iter_tar
+
+    samples = [_sample(3, t, proprio=t != 1) for t in range(4)]
+    write_shard(tmp_path / "s.tar", samples)
+    with open(tmp_path / "s.tar", "rb") as f:
+        got = [decode_sample(d) for d in iter_tar(f)]
+    assert len(got) == len(samples)
+    for a, b in zip(samples, got, strict=True):
+        _same(a, b)
