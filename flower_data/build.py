@@ -59,7 +59,9 @@ from flower_data.standardize import standardize
 from flower_data.stats import ArrayStats, RunningStats
 
 #: Bumped whenever the bytes a task writes would change for the same inputs (invalidates resume).
-BUILD_FORMAT = 2
+#: 3: the passes parse only the step fields the entry can use (``read_keys``), so a damaged field
+#: the entry does not use no longer skips its episode.
+BUILD_FORMAT = 3
 #: Bins of the per-dimension histograms of normalised actions in the report.
 HIST_EDGES = np.linspace(-1.0, 1.0, 41)
 #: Folder (under the output) for per-task records: statistics parts and completion records.
@@ -161,6 +163,27 @@ def _source(entry: DatasetEntry) -> Source:
     return _SOURCES[key]
 
 
+def read_keys(src: Source, entry: DatasetEntry, *, images: bool) -> dict[str, Any]:
+    """``read()`` keyword arguments that limit the parse to the step fields the entry can use, for
+    readers that take ``keys`` (RLDS; each parsed feature costs TensorFlow ops per episode), else {}.
+
+    A field is used when its key is one the entry names (``action``, ``proprio``, ``language``,
+    ``transform_options.proprio_extra``, with ``images`` the mapped views) or extends one with
+    ``/`` or ``_``: transforms read fields under the action key (fractal ``action/world_vector``,
+    droid ``action_dict/...``) and numbered instructions (droid ``language_instruction_2``)."""
+    import inspect
+
+    if "keys" not in inspect.signature(src.read).parameters:
+        return {}
+    names = {entry.action, entry.language, *(entry.transform_options or {}).get("proprio_extra", ())}
+    if entry.proprio is not None:
+        names.add(entry.proprio)
+    if images:
+        names.update(entry.images.values())
+    keys = {k for k in src.step_keys() if any(k == n or k.startswith((f"{n}/", f"{n}_")) for n in names)}
+    return {"keys": keys}
+
+
 def _read_json(path: Path) -> Any | None:
     try:
         return json.loads(path.read_text())
@@ -204,7 +227,8 @@ def _stats_episodes(ctx: BuildContext, task: BuildTask) -> Iterator[Episode | Sk
     entry, space = ctx.entry(task.dataset), ctx.space(task.dataset)
     # Without the image mapping, standardisation neither asks for the (unread) frames nor checks them.
     no_images = replace(entry, images={})
-    for raw in _source(entry).read(task.part, images=False, errors="skip"):
+    src = _source(entry)
+    for raw in src.read(task.part, images=False, errors="skip", **read_keys(src, entry, images=False)):
         if isinstance(raw, Skip):
             yield raw
             continue
@@ -497,7 +521,7 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
     skips: list[Skip] = []
     hist = np.zeros((space.dim, len(HIST_EDGES) - 1), dtype=np.int64)
     seen: list[int] = []
-    for raw in src.read(task.part, images=True, errors="skip"):
+    for raw in src.read(task.part, images=True, errors="skip", **read_keys(src, entry, images=True)):
         if raw.index not in lengths:
             continue  # skipped by the statistics pass
         seen.append(raw.index)

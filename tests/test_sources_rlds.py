@@ -117,6 +117,30 @@ def test_images_false_leaves_pixels_out(twins: dict[str, Path]) -> None:
         np.testing.assert_array_equal(a.steps["action_dict/joint_position"], b.steps["action_dict/joint_position"])
 
 
+def test_keys_parse_only_those_fields(twins: dict[str, Path]) -> None:
+    """``keys`` limits the parse to the named step fields; their values equal a full read's."""
+    src = _src(twins["fractal20220817_data"])
+    full = _read_all(src)
+    keys = {"action/world_vector", "observation/natural_language_instruction", "observation/image"}
+    some = _read_all(src, keys=keys)
+    no_images = _read_all(src, keys=keys, images=False)
+    assert len(full) == len(some) == len(no_images) == EPISODES
+    for a, b, c in zip(full, some, no_images, strict=True):
+        assert isinstance(a, RawEpisode) and isinstance(b, RawEpisode) and isinstance(c, RawEpisode)
+        assert set(b.steps) == keys and set(c.steps) == keys - {"observation/image"}
+        assert (b.index, b.episode_id, b.metadata) == (a.index, a.episode_id, a.metadata)
+        for k in keys:
+            if isinstance(a.steps[k], np.ndarray):
+                np.testing.assert_array_equal(b.steps[k], a.steps[k])
+            else:
+                assert list(b.steps[k]) == list(a.steps[k])
+    part = src.plan(2)[0]
+    with pytest.raises(ValueError, match=r"'ds'.*\['nope'\]"):
+        next(src.read(part, keys={"nope", "action/world_vector"}))
+    with pytest.raises(ValueError, match="not a str"):
+        next(src.read(part, keys="action"))
+
+
 def test_step_keys_come_from_features_json_without_tensorflow(twins: dict[str, Path]) -> None:
     code = (
         "import sys; from flower_data.sources import open_source; "
@@ -271,3 +295,16 @@ def test_nan_written_through_tfds_is_caught(tmp_path: Path) -> None:
     src = _src(factories.write_rlds(tmp_path, "libero_10_no_noops", eps), "libero")
     out = _read_all(src, errors="skip")
     assert isinstance(out[2], Skip) and out[2].reason == "nan_action" and "first at step 4" in out[2].detail
+
+
+def test_keys_leave_a_damaged_unused_field_unread(damaged: Path) -> None:
+    """A field ``keys`` leaves out is not parsed: its damage skips nothing; a used field's still does."""
+    _edit(1, _drop_one_float("steps/reward"))(damaged)
+    src = _src(damaged, "cmu")
+    out = _read_all(src, max_episodes=10, errors="skip", keys={"action", "observation/state"})
+    assert all(isinstance(e, RawEpisode) for e in out) and len(out) == 6
+    full = _read_all(src, max_episodes=10, errors="skip")
+    assert [e.index for e in full if isinstance(e, Skip)] == [1]
+    _edit(2, _nan("steps/action"))(damaged)
+    out = _read_all(src, max_episodes=10, errors="skip", keys={"action"})
+    assert [(e.index, e.reason) for e in out if isinstance(e, Skip)] == [(2, "nan_action")]

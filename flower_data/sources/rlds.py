@@ -9,7 +9,11 @@ Each record (one episode) is parsed with the dataset's own TFDS features, with `
 a ``tfds.features.Sequence`` (stacked ``[T, ...]`` arrays rather than a nested ``tf.data``
 dataset). Image features are not decoded (their bytes are returned, as ``SkipDecoding`` would): the build job decodes
 straight to its target size. With ``images=False`` image features are left out of the parse
-spec, so their bytes are never copied out of the record.
+spec, so their bytes are never copied out of the record. With ``keys`` (a collection of flattened
+step keys) only those step fields are parsed and returned: each parsed feature costs TensorFlow op
+dispatch of its own (a reshape and often a cast, about 0.1 ms per feature and episode), so a
+caller that needs three of a dataset's eleven step fields (the build's statistics pass) should say
+so. Episode fields (metadata) are always parsed.
 
 Keys: step fields flattened as ``observation/image_0``, ``action``, ``action_dict/joint_position``;
 episode fields (everything but ``steps``) as ``episode_metadata/file_path``, ``aspects/success``.
@@ -30,7 +34,7 @@ import contextlib
 import json
 import os
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -134,6 +138,23 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _records(tf: Any, path: Path, start: int) -> Iterator[bytes]:
+    """The serialized records of one TFRecord file from record ``start`` on (earlier ones are read
+    and dropped: the format has no index). Errors (a missing, damaged or cut file) surface at the
+    first ``next`` that meets them, as with ``tf.data``.
+
+    TensorFlow's plain record iterator rather than ``tf.data.TFRecordDataset(path).skip(a)``: a
+    dataset's setup (graph functions traced for it, the iterator) costs about 12 ms of CPU per
+    file read, once per task and pass; this iterator costs next to nothing to open (measured on 4
+    files of 10 libero episodes: opening and reading all records 12 ms against 67 ms). It is the v1 API
+    (``tf.compat.v1.io.tf_record_iterator``, marked deprecated but kept in TF 2)."""
+    it = tf.compat.v1.io.tf_record_iterator(str(path))
+    for _ in range(start):
+        if next(it, None) is None:
+            return  # fewer records than the split info lists: the caller reports the truncation
+    yield from it
+
+
 class RldsSource:
     """One split of a prepared TFDS (RLDS) dataset folder."""
 
@@ -155,7 +176,7 @@ class RldsSource:
             )
         self.step_specs, self.episode_specs = specs_from_features_json(folder / "features.json")
         self._builder: Any = None
-        self._readers: dict[bool, tuple[Any, Any]] = {}
+        self._readers: dict[tuple[bool, frozenset[str] | None], tuple[Any, Any]] = {}
         self._file_list: list[tuple[Path, int]] | None = None
 
     # -- cheap metadata ------------------------------------------------------------------------
@@ -201,9 +222,23 @@ class RldsSource:
 
     # -- reading -------------------------------------------------------------------------------
 
-    def _reader(self, images: bool) -> tuple[Any, Any]:
-        """(features to parse a record with, decoders) for ``images``."""
-        if images not in self._readers:
+    def _check_keys(self, keys: Collection[str] | None) -> frozenset[str] | None:
+        if keys is None:
+            return None
+        if isinstance(keys, str):
+            raise ValueError(f"dataset {self.dataset!r}: read(keys=...) takes a collection of step keys, not a str")
+        wanted = frozenset(keys)
+        unknown = wanted - set(self.step_specs)
+        if unknown:
+            raise ValueError(
+                f"dataset {self.dataset!r}: read(keys=...) names step fields {sorted(unknown)} that {self.path} "
+                f"does not have; its step fields: {sorted(self.step_specs)}"
+            )
+        return wanted
+
+    def _reader(self, images: bool, keys: frozenset[str] | None = None) -> tuple[Any, Any]:
+        """(features to parse a record with, decoders) for ``images`` and the step ``keys`` (None = all)."""
+        if (images, keys) not in self._readers:
             import tensorflow_datasets as tfds
 
             f = tfds.features
@@ -212,11 +247,15 @@ class RldsSource:
             # Image features are parsed as the plain byte strings they are stored as: the same
             # effect as ``tfds.decode.SkipDecoding``, whose per-frame ``map_fn`` costs more than
             # the rest of the parse together.
-            def as_bytes(fd: Any) -> dict[str, Any]:
+            def as_bytes(fd: Any, prefix: str = "") -> dict[str, Any]:
                 out: dict[str, Any] = {}
                 for k, v in fd.items():
                     if isinstance(v, f.FeaturesDict):
-                        out[k] = as_bytes(v)
+                        sub = as_bytes(v, f"{prefix}{k}/")
+                        if sub:
+                            out[k] = sub
+                    elif keys is not None and f"{prefix}{k}" not in keys:
+                        continue
                     elif isinstance(v, f.Image):
                         if images:
                             out[k] = f.Tensor(shape=(), dtype=np.object_)
@@ -229,12 +268,14 @@ class RldsSource:
                 {"steps": f.Sequence(as_bytes(steps)), **{k: v for k, v in features.items() if k != "steps"}}
             )
             decoders = None
-            self._readers[images] = (reading, decoders)
-        return self._readers[images]
+            self._readers[images, keys] = (reading, decoders)
+        return self._readers[images, keys]
 
-    def _decode(self, raw: Any, episode_id: str, index: int, images: bool) -> RawEpisode:
+    def _decode(
+        self, raw: Any, episode_id: str, index: int, images: bool, keys: frozenset[str] | None = None
+    ) -> RawEpisode:
         tf = import_tf()
-        reading, decoders = self._reader(images)
+        reading, decoders = self._reader(images, keys)
         try:
             ex = reading.deserialize_example(raw, decoders=decoders)
         except tf.errors.OpError as e:
@@ -254,26 +295,37 @@ class RldsSource:
                         self.dataset, episode_id, key, "missing_key", f"record has no values for {key!r}"
                     )
         metadata = {k: _plain(v.numpy()) for k, v in flatten({k: v for k, v in ex.items() if k != "steps"}).items()}
-        specs = self.step_specs if images else {k: s for k, s in self.step_specs.items() if s.kind != "image"}
+        specs = {
+            k: s for k, s in self.step_specs.items() if (images or s.kind != "image") and (keys is None or k in keys)
+        }
         check_episode(self.dataset, episode_id, steps, specs, verify_images=self.verify_images)
         return RawEpisode(dataset=self.dataset, index=index, episode_id=episode_id, steps=steps, metadata=metadata)
 
     def _read_file(
-        self, path: Path, n_records: int, offset: int, a: int, b: int, images: bool, errors: str
+        self,
+        path: Path,
+        n_records: int,
+        offset: int,
+        a: int,
+        b: int,
+        images: bool,
+        errors: str,
+        keys: frozenset[str] | None = None,
     ) -> Iterator[RawEpisode | Skip]:
         """Records ``[a, b)`` of one file (local numbering); ``offset`` = global index of record 0."""
         tf = import_tf()
-        records = iter(tf.data.TFRecordDataset(str(path)).skip(a).take(b - a))
+        records = _records(tf, path, a)
         for local in range(a, b):
             episode_id = f"{path.name} #{local}"
             try:
                 raw = next(records)
             except StopIteration:
                 problem = f"{path.name} ends after {local} of the {n_records} records its split info lists (truncated)"
-            except tf.errors.OpError as e:
-                problem = f"record {local} of {path.name} is unreadable ({type(e).__name__}: {e.message})"
+            except (tf.errors.OpError, OSError) as e:
+                detail = e.message if isinstance(e, tf.errors.OpError) else str(e)
+                problem = f"record {local} of {path.name} is unreadable ({type(e).__name__}: {detail})"
             else:
-                decode = partial(self._decode, raw, episode_id, offset + local, images)
+                decode = partial(self._decode, raw, episode_id, offset + local, images, keys)
                 yield from guarded(errors, offset + local, decode)
                 continue
             # The file cannot be read past the damage: every remaining episode of it is lost.
@@ -291,8 +343,13 @@ class RldsSource:
                 )
             return
 
-    def read(self, part: ReadSlice, *, images: bool = True, errors: str = "raise") -> Iterator[RawEpisode | Skip]:
+    def read(
+        self, part: ReadSlice, *, images: bool = True, errors: str = "raise", keys: Collection[str] | None = None
+    ) -> Iterator[RawEpisode | Skip]:
+        """The slice's episodes (or their Skips); ``keys`` = the step fields to parse (None = all, see
+        the module docstring); ``images=False`` leaves image fields out whether or not ``keys`` names them."""
         check_errors_arg(errors)
+        wanted = self._check_keys(keys)
         if part.split != self.split or part.format != self.format:
             raise ValueError(
                 f"dataset {self.dataset!r}: slice {part.label()} is not of this {self.format} split {self.split!r}"
@@ -307,5 +364,5 @@ class RldsSource:
         for path, n in files:
             a, b = max(part.start, offset), min(part.stop, offset + n)
             if a < b:
-                yield from self._read_file(path, n, offset, a - offset, b - offset, images, errors)
+                yield from self._read_file(path, n, offset, a - offset, b - offset, images, errors, wanted)
             offset += n
