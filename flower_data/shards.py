@@ -321,8 +321,9 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
 
     The bytes are those of ``webdataset.TarWriter`` with the fixed metadata above (members of a
     sample in sorted name order; tests/test_shards.py compares the two), written through
-    ``tarfile`` directly: one reused ``TarInfo``, no ``BytesIO`` per member, and the SHA-256 taken
-    while writing instead of re-reading the file.
+    ``tarfile`` directly (its archive framing, its end-of-archive padding): no ``BytesIO`` per
+    member, and the SHA-256 taken while writing instead of re-reading the file. Member headers come
+    from :class:`_Headers`, which splices name and size into a header ``tarfile`` built.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -335,7 +336,7 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
             # Plain "w" on a file object writes straight to it, the same bytes as TarWriter's "w|" stream.
             tar = tarfile.open(fileobj=out, mode="w")  # type: ignore[call-overload]  # noqa: SIM115
             try:
-                ti = _tar_template()
+                headers = _Headers(tar)
                 for s in samples:
                     if s.key in seen:
                         raise ValueError(f"write_shard {path}: sample key {s.key!r} appears twice")
@@ -345,9 +346,7 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
                     for member in sorted(members):
                         data = members[member]
                         assert isinstance(data, bytes)
-                        ti.name = f"{s.key}.{member}"
-                        ti.size = len(data)
-                        _add_member(tar, ti, data)
+                        _add_member(tar, headers.header(f"{s.key}.{member}", len(data)), data)
                     count += 1
             finally:
                 tar.close()  # also on failure, so the tar stream does not write into a closed file later
@@ -364,11 +363,10 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
     return ShardInfo(name=name if name is not None else path.name, samples=count, bytes=size, sha256=digest)
 
 
-def _add_member(tar: tarfile.TarFile, ti: tarfile.TarInfo, data: bytes) -> None:
+def _add_member(tar: tarfile.TarFile, header: bytes, data: bytes) -> None:
     """``tar.addfile(ti, io.BytesIO(data))`` without the BytesIO, the TarInfo copy, the chunked copy and
-    the member list a writer never reads: the header tarfile builds, the data, the zero padding to
-    the next 512-byte block."""
-    header = ti.tobuf(tar.format, tar.encoding, tar.errors)
+    the member list a writer never reads: the header, the data, the zero padding to the next
+    512-byte block."""
     write = tar.fileobj.write
     write(header)
     write(data)
@@ -376,6 +374,50 @@ def _add_member(tar: tarfile.TarFile, ti: tarfile.TarInfo, data: bytes) -> None:
     if pad:
         write(_ZEROS[:pad])
     tar.offset += len(header) + len(data) + pad
+
+
+class _Headers:
+    """Member headers of one tar: ``tarfile``'s bytes for our fixed metadata, at a tenth of its cost.
+
+    Written by hand because no tar writer of the field builds a header cheaply: ``TarInfo.tobuf``
+    (what ``tarfile`` and so ``webdataset.TarWriter`` call per member) costs 15-16 us in Python per
+    header, 75-80 us per five-member sample, which was 40% of ``write_shard``'s 0.17 ms per sample
+    and the largest cost of the build above its per-image floor after the frames themselves
+    (benchmarks/RESULTS.md, Build). A header differs between members only in the name, the size
+    and the checksum; so ``tarfile`` builds one header with the fixed fields, and each member's is
+    that header with the name (USTAR field 0-99, NUL-padded) and the size (124-135, 11 octal digits
+    and NUL) spliced in and the checksum (148-155: the byte sum with the checksum field as spaces,
+    6 octal digits, NUL, space) recomputed, as ``tarfile`` formats them. Names that are not short
+    ASCII, and sizes of 8 GiB and more, take ``tarfile``'s own path (they need PAX or base-256
+    fields); the constructor checks the spliced bytes against ``tarfile``'s once, and
+    tests/test_shards.py checks many names and sizes, so the bytes cannot drift from ``tarfile``'s.
+    """
+
+    def __init__(self, tar: tarfile.TarFile) -> None:
+        self._ti = _tar_template()
+        self._args = (tar.format, tar.encoding, tar.errors)
+        base = self._tobuf("", 0)
+        assert len(base) == tarfile.BLOCKSIZE
+        self._mid = base[100:124]  # mode, uid, gid
+        self._mtime = base[136:148]
+        self._tail = base[156:]  # type, link name, magic, version, user and group names, devices
+        self._fixed = sum(self._mid) + sum(self._mtime) + 8 * ord(" ") + sum(self._tail)
+        probe = ("000000000_00000.meta.json", 1234)
+        assert self.header(*probe) == self._tobuf(*probe), "spliced tar header differs from tarfile's"
+
+    def _tobuf(self, name: str, size: int) -> bytes:
+        self._ti.name, self._ti.size = name, size
+        return self._ti.tobuf(*self._args)
+
+    def header(self, name: str, size: int) -> bytes:
+        raw = name.encode("ascii", errors="replace")
+        if len(raw) > 100 or not name.isascii() or not 0 <= size < 8**11:
+            return self._tobuf(name, size)
+        size_field = b"%011o\0" % size
+        chksum = self._fixed + sum(raw) + sum(size_field)
+        return b"".join(
+            (raw, bytes(100 - len(raw)), self._mid, size_field, self._mtime, b"%06o\0 " % chksum, self._tail)
+        )
 
 
 _ZEROS = bytes(tarfile.BLOCKSIZE)

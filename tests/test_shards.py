@@ -255,3 +255,20 @@ def test_loader_reader_reads_our_shards(tmp_path) -> None:
     assert len(got) == len(samples)
     for a, b in zip(samples, got, strict=True):
         _same(a, b)
+
+
+def test_spliced_headers_equal_tarfiles() -> None:
+    """write_shard's header splicing gives tarfile's bytes for every name length and size, and falls
+    back to tarfile itself where a header needs more than USTAR (long or non-ASCII names, huge sizes)."""
+    from flower_data.shards import _Headers
+
+    with tarfile.open(fileobj=io.BytesIO(), mode="w") as tar:
+        headers = _Headers(tar)
+        ti = tarfile.TarInfo()
+        ti.mtime, ti.mode, ti.uname, ti.gname = 0, 0o444, "flower", "flower"
+        names = ["a", "000000001_00002.primary.jpg", "x" * 99, "y" * 100, "z" * 101, "0_0.vue_é.jpg", "k" * 150]
+        sizes = [0, 1, 511, 512, 513, 15_599, 8**11 - 1, 8**11, 10**12]
+        for name in names:
+            for size in sizes:
+                ti.name, ti.size = name, size
+                assert headers.header(name, size) == ti.tobuf(tar.format, tar.encoding, tar.errors), (name, size)
