@@ -154,10 +154,27 @@ def _describe(x: object) -> str:
     return type(x).__name__
 
 
+# .npy headers by (dtype, shape): a shard's arrays share a few shapes, and numpy's header writer
+# costs more than the data (about 5 us of np.save's 7 per small array).
+_NPY_HEADERS: dict[tuple[str, tuple[int, ...]], bytes] = {}
+
+
 def _npy_bytes(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
-    return buf.getvalue()
+    """``np.save(..., allow_pickle=False)``'s bytes: numpy's own header (cached), then the data."""
+    a = np.ascontiguousarray(a)
+    if a.dtype.kind not in "biuf":  # np.save refuses object arrays without pickle; let it say so
+        buf = io.BytesIO()
+        np.save(buf, a, allow_pickle=False)
+        return buf.getvalue()
+    key = (a.dtype.str, a.shape)
+    header = _NPY_HEADERS.get(key)
+    if header is None:
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_1_0(buf, np.lib.format.header_data_from_array_1_0(a))
+        header = buf.getvalue()
+        if len(_NPY_HEADERS) < 256:
+            _NPY_HEADERS[key] = header
+    return header + a.tobytes()
 
 
 def _meta_bytes(meta: Mapping[str, Any]) -> bytes:

@@ -272,3 +272,22 @@ def test_spliced_headers_equal_tarfiles() -> None:
             for size in sizes:
                 ti.name, ti.size = name, size
                 assert headers.header(name, size) == ti.tobuf(tar.format, tar.encoding, tar.errors), (name, size)
+
+
+def test_npy_members_equal_np_save() -> None:
+    from flower_data.shards import _npy_bytes
+
+    rng = np.random.default_rng(3)
+    arrays = [
+        rng.uniform(-1, 1, (20, 7)).astype(np.float32),
+        rng.uniform(-1, 1, (20, 7)).astype(np.float32),  # cached header
+        np.arange(20) % 3 == 0,
+        rng.uniform(-1, 1, 8).astype(np.float32)[::2],  # not contiguous
+        np.zeros((0, 3), np.float32),
+    ]
+    for a in arrays:
+        buf = io.BytesIO()
+        np.save(buf, a, allow_pickle=False)
+        assert _npy_bytes(a) == buf.getvalue()
+    with pytest.raises(ValueError, match="pickle"):
+        _npy_bytes(np.array([{"a": 1}], dtype=object))
