@@ -396,8 +396,8 @@ def _add_member(tar: tarfile.TarFile, header: bytes, data: bytes) -> None:
 class _Headers:
     """Member headers of one tar: ``tarfile``'s bytes for our fixed metadata, at a tenth of its cost.
 
-    Written by hand because no tar writer of the field builds a header cheaply: ``TarInfo.tobuf``
-    (what ``tarfile`` and so ``webdataset.TarWriter`` call per member) costs 15-16 us in Python per
+    Written by hand because neither ``tarfile`` nor ``webdataset`` (whose ``TarWriter`` wraps it)
+    builds a header cheaply: ``TarInfo.tobuf``, which both run per member, costs 15-16 us in Python per
     header, 75-80 us per five-member sample, which was 40% of ``write_shard``'s 0.17 ms per sample
     and the largest cost of the build above its per-image floor after the frames themselves
     (benchmarks/RESULTS.md, Build). A header differs between members only in the name, the size

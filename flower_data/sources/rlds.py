@@ -252,7 +252,7 @@ class RldsSource:
                 for k, v in fd.items():
                     if isinstance(v, f.FeaturesDict):
                         sub = as_bytes(v, f"{prefix}{k}/")
-                        if sub:
+                        if sub or keys is None:  # with keys, a group none of them is in is left out
                             out[k] = sub
                     elif keys is not None and f"{prefix}{k}" not in keys:
                         continue
