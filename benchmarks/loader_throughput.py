@@ -59,12 +59,13 @@ BATCH = 32
 
 def prepare(out: Path, episodes: int) -> tuple[Path, Path]:
     """The RLDS twin and the soup built from it (reused when already there)."""
-    from flower_data import synth
-
     twins, soup = out / "twins", out / "soup"
     rlds = twins / "bridge_dataset" / "1.0.0"
     if not rlds.exists():
-        synth.write("bridge_dataset", twins, episodes=episodes, seed=0)
+        # A child process: writing RLDS imports TensorFlow, whose memory would otherwise sit in this
+        # process and in the loader's resident-memory figure.
+        synth = [sys.executable, "-m", "flower_data.synth", "--out", str(twins), "--episodes", str(episodes)]
+        subprocess.run([*synth, "--only", "bridge_dataset"], check=True, stdout=subprocess.DEVNULL)
     if not (soup / "soup.json").exists():
         (out / "manifest.yaml").write_text(MANIFEST)
         cmd = [
