@@ -176,16 +176,13 @@ class RldsSource:
             )
         self.step_specs, self.episode_specs = specs_from_features_json(folder / "features.json")
         self._builder: Any = None
-        self._readers: dict[tuple[bool, frozenset[str] | None], tuple[Any, Any]] = {}
+        self._readers: dict[tuple[bool, frozenset[str] | None], Any] = {}
         self._file_list: list[tuple[Path, int]] | None = None
 
     # -- cheap metadata ------------------------------------------------------------------------
 
     def step_keys(self) -> set[str]:
         return set(self.step_specs)
-
-    def image_keys(self) -> set[str]:
-        return {k for k, s in self.step_specs.items() if s.kind == "image"}
 
     @property
     def builder(self) -> Any:
@@ -236,8 +233,8 @@ class RldsSource:
             )
         return wanted
 
-    def _reader(self, images: bool, keys: frozenset[str] | None = None) -> tuple[Any, Any]:
-        """(features to parse a record with, decoders) for ``images`` and the step ``keys`` (None = all)."""
+    def _reader(self, images: bool, keys: frozenset[str] | None = None) -> Any:
+        """The features to parse a record with, for ``images`` and the step ``keys`` (None = all)."""
         if (images, keys) not in self._readers:
             import tensorflow_datasets as tfds
 
@@ -264,20 +261,18 @@ class RldsSource:
                 return out
 
             steps = features["steps"].feature
-            reading = f.FeaturesDict(
+            self._readers[images, keys] = f.FeaturesDict(
                 {"steps": f.Sequence(as_bytes(steps)), **{k: v for k, v in features.items() if k != "steps"}}
             )
-            decoders = None
-            self._readers[images, keys] = (reading, decoders)
         return self._readers[images, keys]
 
     def _decode(
         self, raw: Any, episode_id: str, index: int, images: bool, keys: frozenset[str] | None = None
     ) -> RawEpisode:
         tf = import_tf()
-        reading, decoders = self._reader(images, keys)
+        reading = self._reader(images, keys)
         try:
-            ex = reading.deserialize_example(raw, decoders=decoders)
+            ex = reading.deserialize_example(raw)
         except tf.errors.OpError as e:
             reason, field = classify_parse_error(e.message)
             raise EpisodeError(self.dataset, episode_id, field, reason, f"record does not parse: {e.message}") from None
