@@ -41,6 +41,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from transformers import AutoTokenizer, Florence2Config, PreTrainedTokenizerBase
 
+from flower_data.normalize import unnormalize as unnormalize_array
 from flower_train.config import ModelConfig
 from flower_train.model.action_heads import ActionHeads, ActionSpaceSpec, GlobalAdaLN, coerce_action_spaces
 from flower_train.model.flow_transformer import FlowTransformer, LowRankAdaLN, SinusoidEmbedder, stateless_layer_norm
@@ -261,8 +262,8 @@ class FlowerPolicy(nn.Module):
 
     # ----------------------------------------------------------------------------- normalisation
     def unnormalize(self, actions_BHA: torch.Tensor, dataset: torch.Tensor | Sequence[int | str]) -> torch.Tensor:
-        """Invert clip(2·(x−q01)/(q99−q01+1e-8)−1, −1, 1) on each dataset's masked dims; others untouched."""
-        out = actions_BHA.detach().float().clone()
+        """Each dataset's `flower_data.normalize.unnormalize` on its first dims; dims beyond stay untouched."""
+        out = actions_BHA.detach().float().cpu().numpy().copy()
         keys = dataset.tolist() if isinstance(dataset, torch.Tensor) else list(dataset)
         if len(keys) != out.shape[0]:
             raise ValueError(f"unnormalize got {len(keys)} dataset ids for {out.shape[0]} samples")
@@ -271,13 +272,9 @@ class FlowerPolicy(nn.Module):
             if name not in self.statistics:
                 raise ValueError(f"no statistics for dataset {name!r}; have {sorted(self.statistics)}")
             act = self.statistics[name]["action"]
-            q01 = torch.tensor(act["q01"], dtype=torch.float32, device=out.device)
-            q99 = torch.tensor(act["q99"], dtype=torch.float32, device=out.device)
-            mask = torch.tensor(act.get("mask", [True] * len(q01)), dtype=torch.bool, device=out.device)
-            d = q01.shape[0]
-            raw = (out[b, :, :d] + 1.0) / 2.0 * (q99 - q01 + 1e-8) + q01
-            out[b, :, :d] = torch.where(mask, raw, out[b, :, :d])
-        return out
+            d = len(act["q01"])
+            out[b, :, :d] = unnormalize_array(out[b, :, :d], act["q01"], act["q99"], act.get("mask", [True] * d))
+        return torch.from_numpy(out).to(actions_BHA.device)
 
     # ----------------------------------------------------------------------------- parameters
     def named_vlm_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
