@@ -134,10 +134,16 @@ def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _atomic_write_json(path: Path, obj: Any) -> None:
+def atomic_write_json(path: Path, obj: Any, *, indent: int | None = None) -> None:
+    """Write ``obj`` as sorted-key JSON (compact, or indented by ``indent``) via a temporary file and rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(obj, sort_keys=True, separators=(",", ":")) + "\n")
+    text = (
+        json.dumps(obj, sort_keys=True, separators=(",", ":"))
+        if indent is None
+        else json.dumps(obj, indent=indent, sort_keys=True)
+    )
+    tmp.write_text(text + "\n")
     os.replace(tmp, path)
 
 
@@ -270,7 +276,7 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
         "episodes": kept,
         "skips": skips,
     }
-    _atomic_write_json(cache, part)
+    atomic_write_json(cache, part)
     return part
 
 
@@ -565,7 +571,7 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
         "skips": [asdict(s) for s in skips],
         "hist": hist.tolist(),
     }
-    _atomic_write_json(record_path(out, task), rec)
+    atomic_write_json(record_path(out, task), rec)
     return {**rec, "reused": False}
 
 

@@ -13,7 +13,6 @@ soup.json are pure functions of the inputs; report.md alone carries timings.
 
 from __future__ import annotations
 
-import json
 import os
 import resource
 import time
@@ -35,6 +34,7 @@ from flower_data.build import (
     Executor,
     WritePlan,
     assign_shards,
+    atomic_write_json,
     check_skips,
     in_order,
     plan_tasks,
@@ -138,13 +138,6 @@ def remove_stale(output: Path, dataset: str, keep: set[str]) -> list[str]:
     return removed
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
 def run_build(
     manifest: Manifest, options: BuildOptions, executor: Executor, *, log: Callable[[str], None] = print
 ) -> BuildResult:
@@ -224,7 +217,7 @@ def run_build(
         removed = remove_stale(out, n, {s.name for s in shards})
         if removed:
             log(f"  {n}: removed {len(removed)} stale file(s) from an earlier build")
-        _write_json(out / n / "dataset_statistics.json", statistics.to_openvla_dict(n))
+        atomic_write_json(out / n / "dataset_statistics.json", statistics.to_openvla_dict(n), indent=2)
         soup_datasets.append(
             SoupDataset(
                 name=n,
