@@ -485,7 +485,7 @@ def episode_samples(
                 key=f"{ep.index:09d}_{t:05d}",
                 images={v: jpegs[v][t] for v in jpegs},
                 actions=np.ascontiguousarray(actions[t]),
-                actions_valid=np.ascontiguousarray(valid[t].astype(bool)),
+                actions_valid=valid[t],  # chunk_actions gives bool [T, H]: each row is contiguous
                 proprio=None if proprio is None else np.ascontiguousarray(proprio[t]),
                 meta={
                     "dataset": ep.dataset,
