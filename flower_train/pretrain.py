@@ -258,7 +258,16 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
     step, rng_state = 0, None
     if ckpt is not None:
-        meta, loader_state, rng_state = load_checkpoint(acc, ckpt)
+        try:
+            meta, loader_state, rng_state = load_checkpoint(acc, ckpt)
+        except RuntimeError as e:
+            if "Error(s) in loading state_dict" not in str(e):
+                raise
+            raise ConfigError(
+                f"{ckpt}: its weights do not fit the model built from {soup_path} (action spaces "
+                f"{space_names}); resume with the soup the run was started with, or use a new --output\n"
+                f"{str(e).splitlines()[0]}"
+            ) from e
         loader.load_state_dict(loader_state)
         step = int(meta["step"])
         if ema is not None:

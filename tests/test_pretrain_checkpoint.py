@@ -130,3 +130,22 @@ def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path, capsys) -> None:
     args = ["--preset", "debug", "--soup", str(soup), "--output", str(run_dir), "--set", "run.tensorboard=false"]
     assert main(args) == 2
     assert "already holds a run; continue it with --resume auto" in capsys.readouterr().err
+
+
+def test_resume_with_other_action_spaces_is_a_clear_error(tmp_path, capsys) -> None:
+    from soup_factory import Spec, make_soup
+
+    from flower_train.pretrain import main
+
+    run_dir = tmp_path / "run"
+    sets = ["--set", "run.tensorboard=false", "--set", "run.plot=false", "--set", "run.batch_size=2"]
+    base = ["--preset", "debug", "--output", str(run_dir), "--max-steps", "1", *sets]
+    assert main(["--soup", str(small_soup(tmp_path / "soup")), *base]) == 0
+    other = make_soup(
+        tmp_path / "other", [Spec(name="gamma", action_space="joint_pos", episodes=4, steps=12, shards=1)],
+        chunk_length=8, image_size=(32, 32),
+    )  # fmt: skip
+    capsys.readouterr()
+    assert main(["--soup", str(other.path), *base, "--max-steps", "2", "--resume", "auto"]) == 2
+    err = capsys.readouterr().err
+    assert "its weights do not fit the model built from" in err and "['joint_pos']" in err
