@@ -116,7 +116,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--action-spaces", default=DEFAULT_ACTION_SPACES, help="comma list of name:dim")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = ap.parse_args(argv)
-    policy = build_meta_policy(model_preset(args.preset), parse_action_spaces(args.action_spaces))
+    try:
+        policy = build_meta_policy(model_preset(args.preset), parse_action_spaces(args.action_spaces))
+    except ValueError as e:  # a malformed --action-spaces: the user's to fix
+        ap.error(str(e))
     counts = count_parameters(policy)
     if args.json:
         json.dump({"preset": args.preset, "counts": counts, "paper": PAPER}, sys.stdout, indent=2)

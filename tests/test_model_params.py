@@ -79,3 +79,11 @@ def test_cli_table_names_every_component(capsys):
         "total",
     ):
         assert label in text
+
+
+@pytest.mark.parametrize("spaces", ["eef_delta", "eef_delta:0"])
+def test_cli_bad_action_spaces_is_a_usage_error(capsys, spaces):
+    with pytest.raises(SystemExit) as exc:
+        params.main(["--preset", "debug", "--action-spaces", spaces])
+    assert exc.value.code == 2
+    assert "eef_delta" in capsys.readouterr().err
