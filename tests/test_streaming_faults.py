@@ -21,10 +21,12 @@ import pytest
 import torch
 from soup_factory import Soup, Spec, make_soup, rewrite_member, sample_offset, stream_keys
 
+from flower_data.shards import decode_sample
 from flower_data.soup import load_soup
 from flower_data.streaming import make_loader
+from flower_data.streaming.decode import SampleError, _fast_sample, parse_sample
 from flower_data.streaming.partition import DatasetPartition
-from flower_data.streaming.reader import Missing, ShardReader, ShardRef
+from flower_data.streaming.reader import Missing, ShardReader, ShardRef, iter_tar
 
 
 def _shard(s: Soup, d: str, i: int) -> Path:
@@ -167,3 +169,25 @@ def test_tar_reader_drops_partial_samples_and_checks_headers(tmp_path: Path) -> 
     damaged[sample_offset(_shard(s, "d", 0), keys[2]) + 10] ^= 0xFF  # a name byte: checksum no longer matches
     with pytest.raises(tarfile.ReadError, match="checksum"):
         list(iter_tar(io.BytesIO(bytes(damaged))))
+
+
+def test_parse_sample_fast_path_equals_the_format_reader_and_faults_name_the_member(tmp_path: Path) -> None:
+    s = make_soup(tmp_path, [Spec(name="d", episodes=1, steps=4, shards=1, proprio_dim=3)], image_size=(8, 8))
+    with open(_shard(s, "d", 0), "rb") as f:
+        raw = next(iter_tar(f))
+    assert _fast_sample(raw) is not None  # the fast path, not the fallback
+    fast, slow = parse_sample(raw), decode_sample(raw)
+    assert fast.key == slow.key == s.shard_keys["d"][0][0]
+    assert dict(fast.images) == dict(slow.images) and fast.meta == slow.meta
+    assert fast.proprio is not None and slow.proprio is not None
+    for a, b in ((fast.actions, slow.actions), (fast.actions_valid, slow.actions_valid), (fast.proprio, slow.proprio)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    with pytest.raises(SampleError, match="__key__") as e:
+        parse_sample({k: v for k, v in raw.items() if k != "__key__"})
+    assert e.value.reason == "bad_sample"
+    with pytest.raises(SampleError, match=r"actions\.npy") as e:
+        parse_sample({k: v for k, v in raw.items() if k != "actions.npy"})
+    assert e.value.reason == "bad_npy"
+    with pytest.raises(SampleError, match=r"proprio\.npy") as e:
+        parse_sample({**raw, "proprio.npy": b"\x93NUMPY garbage"})
+    assert e.value.reason == "bad_npy"

@@ -17,7 +17,7 @@ import io
 import json
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from flower_data.shards import ShardFormatError, ShardSample, decode_sample
+from flower_data.shards import ARRAY_MEMBERS, IMAGE_EXT, ShardFormatError, ShardSample, decode_sample
 
 CROP_SCALE = (0.8, 1.0)
 CROP_RATIO = (0.9, 1.1)
@@ -94,9 +94,9 @@ def _fast_sample(raw: Mapping[str, Any]) -> ShardSample | None:
     for member, data in raw.items():
         if member == "__key__":
             continue
-        if member.endswith(".jpg") and data[:3] == b"\xff\xd8\xff":
-            images[member[:-4]] = data
-        elif member in ("actions.npy", "actions_valid.npy", "proprio.npy"):
+        if member.endswith(IMAGE_EXT) and data[:3] == b"\xff\xd8\xff":
+            images[member[: -len(IMAGE_EXT)]] = data
+        elif member in ARRAY_MEMBERS:
             arr = _fast_npy(data)
             if arr is None:
                 return None
@@ -110,9 +110,9 @@ def _fast_sample(raw: Mapping[str, Any]) -> ShardSample | None:
                 return None
         else:
             return None
-    if meta is None or "actions.npy" not in arrays or "actions_valid.npy" not in arrays:
-        return None
-    key = raw["__key__"]
+    key = raw.get("__key__")
+    if key is None or meta is None or "actions.npy" not in arrays or "actions_valid.npy" not in arrays:
+        return None  # decode_sample names what is missing
     return ShardSample(
         key=key.decode() if isinstance(key, bytes) else str(key),
         images=images,
@@ -423,9 +423,3 @@ def finish_batch(batch: dict[str, Any]) -> dict[str, Any]:
     """The torch batch: views of the batch's one buffer (no copies) and the string lists."""
     t = batch["_tensors"]
     return {k: t[k] if k in t else batch[k] for k in BATCH_KEYS}
-
-
-def views_of(names: Sequence[str]) -> tuple[str, ...]:
-    """Canonical views first (primary, secondary, wrist), then any others sorted."""
-    canon = ("primary", "secondary", "wrist")
-    return tuple(v for v in canon if v in names) + tuple(sorted(set(names) - set(canon)))
