@@ -191,3 +191,20 @@ def test_parse_sample_fast_path_equals_the_format_reader_and_faults_name_the_mem
     with pytest.raises(SampleError, match=r"proprio\.npy") as e:
         parse_sample({**raw, "proprio.npy": b"\x93NUMPY garbage"})
     assert e.value.reason == "bad_npy"
+
+
+def test_reader_reuses_the_open_shard_for_runs_that_follow_on(tmp_path: Path) -> None:
+    s = make_soup(tmp_path, [Spec(name="d", episodes=1, steps=6, shards=1)], image_size=(8, 8))
+    info = s.index.dataset("d").shards[0]
+    ref = ShardRef(url=str(_shard(s, "d", 0)), samples=6, bytes=info.bytes, sha256=info.sha256, cache_name=info.name)
+    reader = ShardReader()
+    keys = []
+    for start, stop in ((0, 2), (2, 5), (5, 6)):
+        items, error = reader.read(ref, start, stop)
+        assert error is None
+        keys += [i["__key__"].decode() for i in items if not isinstance(i, Missing)]
+    assert keys == s.shard_keys["d"][0] and reader.opened == 1
+    items, _ = reader.read(ref, 1, 3)  # not where the open stream stands: reopened, skipping to sample 1
+    assert [i["__key__"].decode() for i in items if not isinstance(i, Missing)] == s.shard_keys["d"][0][1:3]
+    assert reader.opened == 2
+    reader.close()

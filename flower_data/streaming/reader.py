@@ -237,9 +237,6 @@ class ShardCache:
         self.evict(keep=target)
         return target
 
-    def size(self) -> int:
-        return sum(p.stat().st_size for p in self.root.rglob("*.tar") if p.is_file())
-
     def evict(self, keep: Path) -> None:
         if self.limit_bytes is None:
             return
