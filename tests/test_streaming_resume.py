@@ -100,6 +100,8 @@ def test_resume_rejects_another_soup_or_seed(tmp_path: Path) -> None:
         make_loader(str(t.path), batch_size=2).load_state_dict(state)
     with pytest.raises(ValueError, match="seed"):
         make_loader(str(s.path), batch_size=2, seed=9).load_state_dict(state)
+    with pytest.raises(ValueError, match=r"lacks fields \['positions'\]"):
+        make_loader(str(s.path), batch_size=2).load_state_dict({k: v for k, v in state.items() if k != "positions"})
 
 
 def test_elastic_resume_two_ranks_to_one(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:

@@ -337,6 +337,9 @@ class FlowerLoader:
                 f"loader state: expected format {STATE_FORMAT!r} version {STATE_VERSION}, got "
                 f"{state.get('format')!r} {state.get('version')!r}"
             )
+        missing = [k for k in self.state_dict() if k not in state]
+        if missing:
+            raise ValueError(f"loader state lacks fields {missing}; expected what state_dict() writes")
         names = [d.name for d in self.soup.datasets]
         shard_samples = [[s.samples for s in d.shards] for d in self.soup.datasets]
         if state["datasets"] != names or state["shard_samples"] != shard_samples:
