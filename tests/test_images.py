@@ -38,8 +38,10 @@ def test_resize_matches_pillow_lanczos() -> None:
     full = np.asarray(Image.open(io.BytesIO(jpg)).convert("RGB").resize((224, 224), Image.Resampling.LANCZOS))
     np.testing.assert_array_equal(decode_resize(jpg, (224, 224)), full)
     # upscaling (DROID's 180x320 to 224x224) and non-square targets
-    assert decode_resize(_photo(180, 320), (224, 224)).shape == (224, 224, 3)
-    assert decode_resize(img, (100, 60)).shape == (100, 60, 3)
+    for src, (h, w) in ((_photo(180, 320), (224, 224)), (img, (100, 60))):
+        out = decode_resize(src, (h, w))
+        assert out.shape == (h, w, 3)
+        np.testing.assert_array_equal(out, np.asarray(Image.fromarray(src).resize((w, h), Image.Resampling.LANCZOS)))
     # same size: unchanged pixels
     np.testing.assert_array_equal(decode_resize(img, (256, 320)), img)
 
