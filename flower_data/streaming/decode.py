@@ -317,7 +317,8 @@ def _batch_specs(layout: Layout, b: int) -> list[tuple[str, str | None, tuple[in
     return specs
 
 
-def _storage(nbytes: int, shared: bool) -> torch.Tensor:
+def new_storage(nbytes: int, shared: bool) -> torch.Tensor:
+    """A uint8 tensor of ``nbytes`` (in shared memory when ``shared``: a DataLoader worker's batch)."""
     if shared:
         try:
             # Straight into shared memory: sending the batch to the main process then copies nothing.
@@ -327,21 +328,40 @@ def _storage(nbytes: int, shared: bool) -> torch.Tensor:
     return torch.empty(nbytes, dtype=torch.uint8)
 
 
-def empty_batch(layout: Layout, batch_size: int, *, shared: bool = False) -> dict[str, Any]:
-    """One batch to fill: numpy views (images [B, 3, h, w]) of a single torch buffer.
-
-    All arrays of a batch live in one storage, so handing the batch from a worker process to the
-    main process passes one shared-memory file instead of one per array (each costs a round trip to
-    the worker's fd server: most of the main process's time per batch). ``shared``
-    allocates it in shared memory directly (in a DataLoader worker). Everything but the images is
-    zeroed; :func:`fill_row` writes every image row whole (zeros for a missing view)."""
+def _plan(
+    layout: Layout, batch_size: int
+) -> tuple[list[tuple[str, str | None, tuple[int, ...], torch.dtype]], list[int], int]:
     specs = _batch_specs(layout, batch_size)
     offsets, total = [], 0
     for _, _, shape, dtype in specs:
         offsets.append(total)
         nbytes = math.prod(shape) * dtype.itemsize
         total += -(-nbytes // _ALIGN) * _ALIGN
-    buf = _storage(max(total, 1), shared)
+    return specs, offsets, max(total, 1)
+
+
+def batch_nbytes(layout: Layout, batch_size: int) -> int:
+    """Size of the one buffer a batch lives in (see :func:`empty_batch`)."""
+    return _plan(layout, batch_size)[2]
+
+
+def empty_batch(
+    layout: Layout, batch_size: int, *, shared: bool = False, buffer: torch.Tensor | None = None
+) -> dict[str, Any]:
+    """One batch to fill: numpy views (images [B, 3, h, w]) of a single torch buffer.
+
+    All arrays of a batch live in one storage, so handing the batch from a worker process to the
+    main process passes one shared-memory file instead of one per array (each costs a round trip to
+    the worker's fd server: most of the main process's time per batch). ``shared``
+    allocates it in shared memory directly (in a DataLoader worker); ``buffer`` (uint8, at least
+    :func:`batch_nbytes` long) reuses one instead of allocating. Everything but the images is
+    zeroed; :func:`fill_row` writes every image row whole (zeros for a missing view)."""
+    specs, offsets, total = _plan(layout, batch_size)
+    if buffer is None:
+        buf = new_storage(total, shared)
+    else:
+        assert buffer.dtype == torch.uint8 and buffer.numel() >= total, (buffer.dtype, buffer.numel(), total)
+        buf = buffer
     tensors: dict[str, Any] = {"images": {}, "image_mask": {}}
     for off, (key, view, shape, dtype) in zip(offsets, specs, strict=True):
         n = math.prod(shape) * dtype.itemsize
@@ -423,3 +443,44 @@ def finish_batch(batch: dict[str, Any]) -> dict[str, Any]:
     """The torch batch: views of the batch's one buffer (no copies) and the string lists."""
     t = batch["_tensors"]
     return {k: t[k] if k in t else batch[k] for k in BATCH_KEYS}
+
+
+def _batch_tensors(batch: Mapping[str, Any]) -> list[tuple[str, str | None, torch.Tensor]]:
+    out: list[tuple[str, str | None, torch.Tensor]] = []
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            out.append((k, None, v))
+        elif isinstance(v, dict):
+            out += [(k, view, t) for view, t in v.items() if isinstance(t, torch.Tensor)]
+    return out
+
+
+def own_batch(batch: dict[str, Any]) -> dict[str, Any]:
+    """The batch with its tensors moved out of their (shared) buffer into private memory of this
+    process: one copy of the whole buffer, the tensors views of the copy at the same offsets. After
+    it nothing the caller gets refers to the old buffer, which its worker may then refill."""
+    tensors = _batch_tensors(batch)
+    if not tensors:
+        return batch
+    storages = {t.untyped_storage().data_ptr() for _, _, t in tensors}
+    if len(storages) != 1:  # not one buffer (e.g. pinned per tensor): copy each
+        copies = {(k, v): t.clone() for k, v, t in tensors}
+    else:
+        src = tensors[0][2].untyped_storage()
+        own = torch.empty(src.nbytes(), dtype=torch.uint8)
+        # numpy's copy, not torch's: torch splits a copy this size over its intra-op threads, and
+        # in the main process beside busy workers a thread's share waits for a core (a 4.8 MB copy
+        # took 5.6 ms instead of 1).
+        np.copyto(own.numpy(), torch.empty(0, dtype=torch.uint8).set_(src).numpy())
+        st = own.untyped_storage()
+        copies = {
+            (k, v): torch.empty(0, dtype=t.dtype).set_(st, t.storage_offset(), t.size(), t.stride())
+            for k, v, t in tensors
+        }
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in batch.items()}
+    for (k, v), t in copies.items():
+        if v is None:
+            out[k] = t
+        else:
+            out[k][v] = t
+    return out

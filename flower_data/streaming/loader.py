@@ -10,6 +10,8 @@ whole resume state (see docs/streaming.md).
 from __future__ import annotations
 
 import logging
+import multiprocessing
+from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -19,7 +21,17 @@ import torch
 import torch.utils.data
 
 from flower_data.soup import SoupDataset, SoupIndex, load_soup
-from flower_data.streaming.decode import Layout, SampleError, empty_batch, fill_row, finish_batch, parse_sample
+from flower_data.streaming.decode import (
+    Layout,
+    SampleError,
+    batch_nbytes,
+    empty_batch,
+    fill_row,
+    finish_batch,
+    new_storage,
+    own_batch,
+    parse_sample,
+)
 from flower_data.streaming.mixing import batch_choices
 from flower_data.streaming.partition import DatasetPartition, Window, elastic_position, worker_batches
 from flower_data.streaming.reader import Missing, RawSample, ShardCache, ShardReader, ShardRef
@@ -149,6 +161,48 @@ class _Cursor:
         return self._slots[slot], self._slot_urls[slot]
 
 
+class _BufferRing:
+    """A worker's batch buffers in shared memory, each refilled only after the main process has
+    copied its last batch out and said so in ``released`` (one counter per worker and slot).
+
+    Why not a fresh buffer per batch: the pages of a new shared-memory buffer are allocated and
+    zeroed on first touch, 2.4 ms per 4.8 MB batch (32 x 224x224 RGB; 74 us per sample, measured),
+    about a seventh of what a worker spends per batch. A refilled buffer costs none of that, and
+    copying the batch out in the main process (one memcpy) is cheaper than those faults. torch's
+    DataLoader has no such reuse: it cannot know when the consumer is done with a tensor. Here the
+    main process does (:meth:`FlowerLoader._consume` copies every batch before handing it on). When
+    every slot is still in flight, the batch gets a fresh buffer outside the ring (slot -1)."""
+
+    def __init__(self, released: Any, worker: int, size: int, nbytes: int):
+        self.released, self.size, self.nbytes = released, size, nbytes
+        self.base = worker * size
+        self.buffers: list[torch.Tensor] = []
+        self.sent: list[int] = []  # batch number last handed out in each slot
+
+    def take(self, batch: int) -> tuple[int, torch.Tensor]:
+        """(slot, buffer) for ``batch``."""
+        with self.released.get_lock():  # the lock orders the main process's copy before our refill
+            done = self.released[self.base : self.base + len(self.buffers)]
+        for slot, (sent, rel) in enumerate(zip(self.sent, done, strict=True)):
+            if sent == rel:
+                self.sent[slot] = batch
+                return slot, self.buffers[slot]
+        buf = new_storage(self.nbytes, True)
+        if len(self.buffers) == self.size:
+            return -1, buf
+        self.buffers.append(buf)
+        self.sent.append(batch)
+        return len(self.buffers) - 1, buf
+
+
+def release_array(num_workers: int, ring: int) -> Any:
+    """Shared counters, one per worker and ring slot: the batch number whose buffer the main process
+    has finished with (-1: none yet). multiprocessing's default context, as the DataLoader's."""
+    arr = multiprocessing.get_context().Array("q", num_workers * ring)
+    arr[:] = [-1] * (num_workers * ring)
+    return arr
+
+
 class SoupStream(torch.utils.data.IterableDataset):
     """The batches of one rank, as a torch IterableDataset (each DataLoader worker plays one logical stream).
 
@@ -162,6 +216,10 @@ class SoupStream(torch.utils.data.IterableDataset):
         self.soup, self.cfg, self.start_batch = soup, cfg, start_batch
         self.positions = [list(p) for p in positions]
         self.faults: list[dict[str, int]] = [{} for _ in positions]
+        self.released: Any = None
+        """Set by FlowerLoader for worker processes: the counters of :class:`_BufferRing` (None: no reuse)."""
+        self.ring = 0
+        """Buffers per worker in the ring."""
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = torch.utils.data.get_worker_info()
@@ -185,9 +243,13 @@ class SoupStream(torch.utils.data.IterableDataset):
         space_index = [soup.action_space_index(ds.action_space) for ds in soup.datasets]
         faults = dict(self.faults[logical])
         shared = torch.utils.data.get_worker_info() is not None  # batches go to the main process
+        ring = None
+        if shared and self.released is not None:
+            ring = _BufferRing(self.released, logical, self.ring, batch_nbytes(layout, cfg.batch_size))
         b = first
         while True:
-            arr = empty_batch(layout, cfg.batch_size, shared=shared)
+            slot, buffer = ring.take(b) if ring is not None else (-1, None)
+            arr = empty_batch(layout, cfg.batch_size, shared=shared, buffer=buffer)
             for j, d in enumerate(
                 batch_choices(weights, seed=cfg.seed, rank=cfg.rank, batch=b, batch_size=cfg.batch_size)
             ):
@@ -202,6 +264,7 @@ class SoupStream(torch.utils.data.IterableDataset):
                 "batch": b,
                 "positions": [c.position for c in cursors],
                 "faults": dict(faults),
+                "slot": slot,
             }
             yield batch
             b += k
@@ -265,14 +328,19 @@ class FlowerLoader:
         self._faults: list[dict[str, int]] = [{} for _ in range(k)]
         self._base_faults: dict[str, int] = {}  # carried over an elastic resume
         self._active: Any = None
+        self._ring = cfg.prefetch_factor + 2
+        self._slots: deque[int] = deque(maxlen=64)  # ring slots of the latest batches (-1: outside it), for tests
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         self._active = None  # shuts an earlier iteration's workers down
         stream = SoupStream(self.soup, self.cfg, start_batch=self._batches, positions=self._positions)
         stream.faults = [dict(f) for f in self._faults]
+        released = None
         if self.cfg.num_workers == 0:
             it: Iterator[dict[str, Any]] = iter(stream)
         else:
+            stream.ring = self._ring  # in flight: prefetched, queued, being copied
+            stream.released = released = release_array(self.cfg.num_workers, stream.ring)
             dl = torch.utils.data.DataLoader(
                 stream,
                 batch_size=None,
@@ -283,13 +351,25 @@ class FlowerLoader:
             )
             it = iter(dl)
         self._active = it
-        return self._consume(it)
+        return self._consume(it, released)
 
-    def _consume(self, it: Iterator[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    def _consume(self, it: Iterator[dict[str, Any]], released: Any) -> Iterator[dict[str, Any]]:
+        mapped: dict[tuple[int, int], Any] = {}  # (worker, slot) -> its buffer's storage, mapped here
         for batch in it:
             if self._active is not it:
                 return  # a newer iteration took over
             info = batch.pop("_stream")
+            self._slots.append(info["slot"])
+            if info["slot"] >= 0:
+                # The buffer goes back to its worker: hand on a copy (unless pin_memory already made one).
+                if not batch["actions"].is_pinned():
+                    # Holding the received storage keeps its mapping (torch's rebuild finds it in its
+                    # cache when the worker sends the buffer again): a fresh mapping faults every page
+                    # in again as the copy reads it (about 30 us per sample of main-process CPU, measured).
+                    mapped[info["logical"], info["slot"]] = batch["actions"].untyped_storage()
+                    batch = own_batch(batch)
+                with released.get_lock():
+                    released[info["logical"] * self._ring + info["slot"]] = info["batch"]
             assert info["batch"] == self._batches, (info["batch"], self._batches)  # round-robin order held
             self._positions[info["logical"]] = list(info["positions"])
             self._faults[info["logical"]] = dict(info["faults"])
