@@ -11,9 +11,9 @@ and opened the TFDS builder, before the clock starts; that start-up is timed and
 both passes, shards, soup.json, statistics, report and plots.
 
 Targets: c1 >= 0.8 x b; c2 >= 1.8 x c1; peak worker RSS flat between the half-size and full-size
-twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 2-4 minutes on 2 cores)::
+twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 5-7 minutes on 2 cores)::
 
-    python benchmarks/build_throughput.py --episodes 240 --json benchmarks/out/build_throughput.json
+    python benchmarks/build_throughput.py --episodes 600 --json benchmarks/out/build_throughput.json
 """
 
 from __future__ import annotations
@@ -130,7 +130,13 @@ def our_build(manifest_path: Path, out: Path, workers: int, twin: str) -> dict[s
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", type=int, default=240, help="episodes of the full-size twin (default 240)")
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=600,
+        help="episodes of the full-size twin (default 600: ~18k frames, so that (b), (c1) and (c2) each run ~20 s "
+        "or more on 2 cores, as the target asks, and fixed costs do not decide the ratios)",
+    )
     p.add_argument("--json", default="benchmarks/out/build_throughput.json", help="where to write the results")
     p.add_argument("--workdir", default=None, help="scratch folder (default: a temporary one, removed)")
     args = p.parse_args(argv)
@@ -193,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     assert isinstance(ratios, dict)
     for k, v in ratios.items():
         print(f"{k:32s} {v:8.2f}")
+    short = [k for k in ("a", "b", "c1", "c2") if secs[k] < 20]
+    if short:
+        print(f"note: {', '.join(short)} ran under 20 s; the targets are for twins large enough to run >= 20 s")
     rss = results["peak_worker_rss_mib"]
     assert isinstance(rss, dict)
     print("peak worker RSS (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in rss.items()))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import resource
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -138,6 +139,13 @@ def remove_stale(output: Path, dataset: str, keep: set[str]) -> list[str]:
     return removed
 
 
+def _import_plotting() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+
+
 def run_build(
     manifest: Manifest, options: BuildOptions, executor: Executor, *, log: Callable[[str], None] = print
 ) -> BuildResult:
@@ -145,6 +153,10 @@ def run_build(
     from flower_data.report import write_report
 
     t_start = time.perf_counter()
+    # The report's plots need matplotlib (0.5 s to import, measured): import it while the driver
+    # only waits for the passes' tasks, not after them, where it would add to the build's time.
+    plotting = threading.Thread(target=_import_plotting, name="import-matplotlib", daemon=True)
+    plotting.start()
     out = Path(options.output)
     out.mkdir(parents=True, exist_ok=True)
     ctx = BuildContext(manifest=manifest, options=options)
@@ -266,6 +278,7 @@ def run_build(
     )
     soup_path = write_soup(out / "soup.json", index)
     elapsed = time.perf_counter() - t_start
+    plotting.join()
     report_path, plots_dir = write_report(out, index, reports, options=options, seconds=elapsed)
     assert (out / STATE_DIR).is_dir()
     phases["outputs"] = time.perf_counter() - t_start - sum(phases.values())
