@@ -5,21 +5,30 @@
       .plan(n)        one slice per TFRecord file shard (TFDS split info), cut into <= n episodes
       .read(slice)    the slice's records, read from its files only; images stay encoded
 
-Each record (one episode) is parsed with the dataset's own TFDS features, with ``steps`` read as
-a ``tfds.features.Sequence`` (stacked ``[T, ...]`` arrays rather than a nested ``tf.data``
-dataset). Image features are not decoded (their bytes are returned, as ``SkipDecoding`` would): the build job decodes
-straight to its target size. With ``images=False`` image features are left out of the parse
-spec, so their bytes are never copied out of the record. With ``keys`` (a collection of flattened
-step keys) only those step fields are parsed and returned: each parsed feature costs TensorFlow op
-dispatch of its own (a reshape and often a cast, about 0.1 ms per feature and episode), so a
-caller that needs three of a dataset's eleven step fields (the build's statistics pass) should say
-so. Episode fields (metadata) are always parsed.
+Each record (one episode) is read as the dataset's own TFDS features parse it, with ``steps`` read
+as a ``tfds.features.Sequence`` (stacked ``[T, ...]`` arrays rather than a nested ``tf.data``
+dataset). Image features are not decoded (their bytes are returned, as ``SkipDecoding`` would): the
+build job decodes straight to its target size. With ``images=False`` image features are left out,
+so their bytes are never copied out of the record. With ``keys`` (a collection of flattened step
+keys) only those step fields are read and returned (the build's statistics pass needs three of a
+dataset's eleven). Episode fields (metadata) are always read.
+
+Two parses, one answer. TFDS's ``deserialize_example`` pays TensorFlow op dispatch from Python per
+feature and episode (a reshape and often a cast, about 0.1 ms each, more than the parse), so by
+default a record is read straight from its ``tf.train.Example`` protobuf (``rlds_fast``), which
+returns exactly what TFDS's parse returns: same keys in the same order, dtypes, shapes, values.
+It covers plain tensors, scalars, text and image bytes, per step or per episode; a dataset with any
+other feature (an ``encoding``, a dynamic shape, a nested sequence, an unusual dtype) uses TFDS for
+that reader, decided once per ``(images, keys)``. TFDS stays the reference and handles every fault:
+a record the fast parse cannot vouch for (anything missing, of another list kind or count,
+inconsistent step lengths, not in canonical encoding, not a protobuf) is parsed again by TFDS,
+which gives today's result or today's classified error.
 
 Keys: step fields flattened as ``observation/image_0``, ``action``, ``action_dict/joint_position``;
 episode fields (everything but ``steps``) as ``episode_metadata/file_path``, ``aspects/success``.
 Text comes back as ``str`` (unicode arrays per step); encoded images as ``list[bytes]``.
 
-Bad records: a record that does not parse (missing key, wrong dtype or shape) is one ``Skip``;
+Bad records: a record that does not parse (missing key, wrong dtype or shape, not an Example) is one ``Skip``;
 a damaged or truncated TFRecord file cannot be read past the damage, so the damaged record and
 every later episode of that file within the slice each get a ``corrupt_record`` Skip (their
 number is known from the split's shard lengths). Options: ``verify_images`` (bool, default
@@ -51,6 +60,7 @@ from flower_data.sources._common import (
     flatten,
     guarded,
 )
+from flower_data.sources.rlds_fast import FastParser, fast_parser
 
 OPTIONS: dict[str, type] = {"verify_images": bool}
 
@@ -177,6 +187,9 @@ class RldsSource:
         self.step_specs, self.episode_specs = specs_from_features_json(folder / "features.json")
         self._builder: Any = None
         self._readers: dict[tuple[bool, frozenset[str] | None], Any] = {}
+        self._fast: dict[tuple[bool, frozenset[str] | None], FastParser | None] = {}
+        self._fast_declined: dict[tuple[bool, frozenset[str] | None], str] = {}  # why not ("" = it is used)
+        self._fast_off = False  # tests: True = every record through TFDS (set before the first read)
         self._file_list: list[tuple[Path, int]] | None = None
 
     # -- cheap metadata ------------------------------------------------------------------------
@@ -266,21 +279,29 @@ class RldsSource:
             )
         return self._readers[images, keys]
 
-    def _decode(
-        self, raw: Any, episode_id: str, index: int, images: bool, keys: frozenset[str] | None = None
-    ) -> RawEpisode:
+    def _fast_parser(self, images: bool, keys: frozenset[str] | None = None) -> FastParser | None:
+        """The fast parse for this reader, or None where it does not mirror TFDS exactly (decided
+        once per reader from its features; ``_fast_off`` turns it off, for tests)."""
+        if (images, keys) not in self._fast:
+            parser, self._fast_declined[images, keys] = fast_parser(self._reader(images, keys))
+            self._fast[images, keys] = None if self._fast_off else parser
+        return self._fast[images, keys]
+
+    def _parse_tfds(
+        self, raw: Any, episode_id: str, images: bool, keys: frozenset[str] | None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(step arrays, episode arrays) of a record, parsed by TFDS: the reference, and the path
+        for every record the fast parse declines; classifies TensorFlow's parse errors."""
         tf = import_tf()
-        reading = self._reader(images, keys)
         try:
-            ex = reading.deserialize_example(raw)
+            ex = self._reader(images, keys).deserialize_example(raw)
         except tf.errors.OpError as e:
             reason, field = classify_parse_error(e.message)
             raise EpisodeError(self.dataset, episode_id, field, reason, f"record does not parse: {e.message}") from None
-        steps: dict[str, Any] = {}
-        for key, value in flatten(ex["steps"]).items():
-            arr = value.numpy()
-            kind = self.step_specs[key].kind
-            steps[key] = _to_text(arr) if kind == "text" else ([bytes(b) for b in arr] if kind == "image" else arr)
+        except UnicodeDecodeError as e:  # TF's error message quotes the record's bytes and is not UTF-8
+            detail = f"record does not parse (not a tf.train.Example; TensorFlow's error unreadable: {e})"
+            raise EpisodeError(self.dataset, episode_id, None, "corrupt_record", detail) from None
+        steps = {key: value.numpy() for key, value in flatten(ex["steps"]).items()}
         # TFDS parses an absent sequence feature as zero-length: that is a missing key, not a short field.
         lengths = {k: len(v) for k, v in steps.items()}
         if lengths and max(lengths.values()) > 0:
@@ -289,7 +310,20 @@ class RldsSource:
                     raise EpisodeError(
                         self.dataset, episode_id, key, "missing_key", f"record has no values for {key!r}"
                     )
-        metadata = {k: _plain(v.numpy()) for k, v in flatten({k: v for k, v in ex.items() if k != "steps"}).items()}
+        episode = {k: v.numpy() for k, v in flatten({k: v for k, v in ex.items() if k != "steps"}).items()}
+        return steps, episode
+
+    def _decode(
+        self, raw: Any, episode_id: str, index: int, images: bool, keys: frozenset[str] | None = None
+    ) -> RawEpisode:
+        fast = self._fast_parser(images, keys)
+        parsed = fast.parse(raw) if fast is not None else None
+        arrays, episode = parsed if parsed is not None else self._parse_tfds(raw, episode_id, images, keys)
+        steps: dict[str, Any] = {}
+        for key, arr in arrays.items():
+            kind = self.step_specs[key].kind
+            steps[key] = _to_text(arr) if kind == "text" else ([bytes(b) for b in arr] if kind == "image" else arr)
+        metadata = {k: _plain(v) for k, v in episode.items()}
         specs = {
             k: s for k, s in self.step_specs.items() if (images or s.kind != "image") and (keys is None or k in keys)
         }
