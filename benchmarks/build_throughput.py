@@ -10,8 +10,11 @@ and opened the TFDS builder, before the clock starts; that start-up is timed and
 (a long build pays it once per worker). The clock then covers the whole ``run_build``: planning,
 both passes, shards, soup.json, statistics, report and plots.
 
+(b), (c1) and (c2) run back to back in each of ``--rounds`` rounds; a ratio is the median of its
+per-round ratios (the machine's load then hits both sides of each), seconds are medians.
+
 Targets: c1 >= 0.8 x b; c2 >= 1.8 x c1; peak worker RSS flat between the half-size and full-size
-twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 5-7 minutes on 2 cores)::
+twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 7 minutes on 2 cores)::
 
     python benchmarks/build_throughput.py --episodes 600 --json benchmarks/out/build_throughput.json
 """
@@ -22,6 +25,7 @@ import argparse
 import json
 import os
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -137,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         help="episodes of the full-size twin (default 600: ~18k frames, so that (b), (c1) and (c2) each run ~20 s "
         "or more on 2 cores, as the target asks, and fixed costs do not decide the ratios)",
     )
+    p.add_argument("--rounds", type=int, default=2, help="rounds of (b), (c1), (c2) (default 2; ratios: medians)")
     p.add_argument("--json", default="benchmarks/out/build_throughput.json", help="where to write the results")
     p.add_argument("--workdir", default=None, help="scratch folder (default: a temporary one, removed)")
     args = p.parse_args(argv)
@@ -157,34 +162,62 @@ def main(argv: list[str] | None = None) -> int:
         twin_full, man_full = paths["full"]
         n_a, t_a = bare_tfds(twin_full)
         frames = encoded_frames(twin_full)
-        n_b, t_b = bare_loop(frames)
-        c1 = our_build(man_full, work / "soup1", 1, twin_full)
-        c2 = our_build(man_full, work / "soup2", 2, twin_full)
-        c2h = our_build(paths["half"][1], work / "soup2h", 2, paths["half"][0])
-        t_c1, t_c2, t_c2h = c1["seconds"], c2["seconds"], c2h["seconds"]
-        rss_c1, rss_c2, rss_c2h = c1["peak_rss_kib"], c2["peak_rss_kib"], c2h["peak_rss_kib"]
-        n_half = len(encoded_frames(paths["half"][0]))
         n = len(frames)
+        # Each round runs (b), (c1) and (c2) back to back, so a change in the machine's load hits a
+        # round's three alike; every ratio is the median of its per-round ratios.
+        rounds: list[dict[str, Any]] = []
+        for r in range(args.rounds):
+            _, t_b = bare_loop(frames)
+            c1 = our_build(man_full, work / "soup1", 1, twin_full)
+            c2 = our_build(man_full, work / "soup2", 2, twin_full)
+            rounds.append({"b": t_b, "c1": c1, "c2": c2})
+            print(
+                f"round {r + 1}: b {t_b:.1f} s, c1 {c1['seconds']:.1f} s, c2 {c2['seconds']:.1f} s; "
+                f"c1/b {t_b / c1['seconds']:.2f}, c2/c1 {c1['seconds'] / c2['seconds']:.2f}",
+                flush=True,
+            )
+        c2h = our_build(paths["half"][1], work / "soup2h", 2, paths["half"][0])
+        n_half = len(encoded_frames(paths["half"][0]))
+        med = statistics.median
+        t_b = med(x["b"] for x in rounds)
+        t_c1 = med(x["c1"]["seconds"] for x in rounds)
+        t_c2 = med(x["c2"]["seconds"] for x in rounds)
+        t_c2h = c2h["seconds"]
         rate = {
             "a_bare_tfds": n_a / t_a,
-            "b_decode_resize_encode": n_b / t_b,
+            "b_decode_resize_encode": n / t_b,
             "c1_build_1_worker": n / t_c1,
             "c2_build_2_workers": n / t_c2,
             "c2_half_size": n_half / t_c2h,
         }
+        per_round = {
+            "c1/b": [x["b"] / x["c1"]["seconds"] for x in rounds],
+            "c2/c1": [x["c1"]["seconds"] / x["c2"]["seconds"] for x in rounds],
+        }
         results.update(
             images=n,
             images_half=n_half,
+            rounds=args.rounds,
             seconds={"a": t_a, "b": t_b, "c1": t_c1, "c2": t_c2, "c2_half": t_c2h},
             images_per_s=rate,
             ratios={
-                "c1/b (target >= 0.8)": rate["c1_build_1_worker"] / rate["b_decode_resize_encode"],
-                "c2/c1 (target >= 1.8)": rate["c2_build_2_workers"] / rate["c1_build_1_worker"],
+                "c1/b (target >= 0.8)": med(per_round["c1/b"]),
+                "c2/c1 (target >= 1.8)": med(per_round["c2/c1"]),
                 "c1/a": rate["c1_build_1_worker"] / rate["a_bare_tfds"],
                 "c2/a": rate["c2_build_2_workers"] / rate["a_bare_tfds"],
             },
-            peak_worker_rss_mib={"c1_full": rss_c1 / 1024, "c2_full": rss_c2 / 1024, "c2_half": rss_c2h / 1024},
-            builds={"c1": c1, "c2": c2, "c2_half": c2h},
+            ratios_per_round=per_round,
+            peak_worker_rss_mib={
+                "c1_full": max(x["c1"]["peak_rss_kib"] for x in rounds) / 1024,
+                "c2_full": max(x["c2"]["peak_rss_kib"] for x in rounds) / 1024,
+                "c2_half": c2h["peak_rss_kib"] / 1024,
+            },
+            builds={
+                **{f"c1_round{i + 1}": x["c1"] for i, x in enumerate(rounds)},
+                **{f"c2_round{i + 1}": x["c2"] for i, x in enumerate(rounds)},
+                "c2_half": c2h,
+            },
+            b_seconds_per_round=[x["b"] for x in rounds],
         )
     finally:
         if args.workdir is None:
@@ -199,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     assert isinstance(ratios, dict)
     for k, v in ratios.items():
         print(f"{k:32s} {v:8.2f}")
+    for k, v in per_round.items():
+        print(f"{k + ' per round':32s} " + ", ".join(f"{x:.2f}" for x in v))
     short = [k for k in ("a", "b", "c1", "c2") if secs[k] < 20]
     if short:
         print(f"note: {', '.join(short)} ran under 20 s; the targets are for twins large enough to run >= 20 s")
