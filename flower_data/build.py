@@ -61,7 +61,11 @@ from flower_data.stats import ArrayStats, RunningStats
 #: Bumped whenever the bytes a task writes would change for the same inputs (invalidates resume).
 #: 3: the passes parse only the step fields the entry can use (``read_keys``), so a damaged field
 #: the entry does not use no longer skips its episode.
-BUILD_FORMAT = 3
+#: 4: a statistics task updates its RunningStats with blocks of episodes (``_StatsBlock``), not one
+#: episode at a time: its mean and std round differently in the last bits.
+BUILD_FORMAT = 4
+#: Rows a statistics task gathers before one RunningStats.update (bounded: 4096 x D float64).
+STATS_BLOCK_ROWS = 4096
 #: Bins of the per-dimension histograms of normalised actions in the report.
 HIST_EDGES = np.linspace(-1.0, 1.0, 41)
 #: Folder (under the output) for per-task records: statistics parts and completion records.
@@ -244,6 +248,36 @@ def _stats_episodes(ctx: BuildContext, task: BuildTask) -> Iterator[Episode | Sk
             yield e.to_skip(raw.index)
 
 
+class _StatsBlock:
+    """Rows gathered into blocks of about ``STATS_BLOCK_ROWS`` before each ``RunningStats.update``.
+
+    An update's fixed cost (per-dimension histogram of NBINS bins built and re-binned into the
+    running one) is about 0.5 ms however few rows it gets: one update per episode of ~30 steps was
+    half of a statistics task's CPU. Memory stays bounded by the block."""
+
+    def __init__(self, stats: RunningStats):
+        self.stats = stats
+        self.rows: list[np.ndarray] = []
+        self.n = 0
+
+    def add(self, x: np.ndarray) -> None:
+        if x.ndim != 2 or x.shape[1] != self.stats.dim:
+            self.stats.update(x)  # raises its ValueError for the shape, as an update per episode would
+        self.rows.append(np.asarray(x, dtype=np.float64))
+        self.n += len(x)
+        if self.n >= STATS_BLOCK_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self.rows:
+            self.stats.update(np.concatenate(self.rows))
+        self.rows, self.n = [], 0
+
+    def done(self) -> RunningStats:
+        self._flush()
+        return self.stats
+
+
 def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
     """Statistics part of one slice (JSON-able; cached under ``_build/stats`` for resume)."""
     fp = stats_fingerprint(ctx, task)
@@ -252,27 +286,27 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
     if isinstance(cached, dict) and cached.get("fingerprint") == fp:
         return cached
     entry, space = ctx.entry(task.dataset), ctx.space(task.dataset)
-    action = RunningStats(space.dim)
-    proprio: RunningStats | None = None
+    action = _StatsBlock(RunningStats(space.dim))
+    proprio: _StatsBlock | None = None
     kept: list[list[int]] = []  # [episode index, length]
     skips: list[dict[str, Any]] = []
     for ep in _stats_episodes(ctx, task):
         if isinstance(ep, Skip):
             skips.append(asdict(ep))
             continue
-        action.update(ep.actions.astype(np.float64))
+        action.add(ep.actions)
         if ep.proprio is not None:
             if proprio is None:
-                proprio = RunningStats(ep.proprio.shape[1])
-            proprio.update(ep.proprio.astype(np.float64))
+                proprio = _StatsBlock(RunningStats(ep.proprio.shape[1]))
+            proprio.add(ep.proprio)
         kept.append([ep.index, ep.length])
     part = {
         "fingerprint": fp,
         "task_id": task.task_id,
         "dataset": task.dataset,
         "has_proprio": entry.proprio is not None,
-        "action": action.to_dict(),
-        "proprio": proprio.to_dict() if proprio is not None else None,
+        "action": action.done().to_dict(),
+        "proprio": proprio.done().to_dict() if proprio is not None else None,
         "episodes": kept,
         "skips": skips,
     }
