@@ -3,6 +3,7 @@
     (a) bare TFDS read: iterate the twin and decode every image (TensorFlow's decoder)
     (b) the per-image floor of the work: decode, Lanczos-resize to 224x224, JPEG-encode, one process,
         with the very function the build calls per frame (``images.resize_encode``)
+    (b2) (b) split over two processes at once: how far the machine itself scales to two busy cores
     (c) build_soup's build (both passes, shards, index, report) on a local Ray with 1 and 2 workers
 
 (c) is the steady state: Ray and its workers are started, and each worker has imported TensorFlow
@@ -10,13 +11,13 @@ and opened the TFDS builder, before the clock starts; that start-up is timed and
 (a long build pays it once per worker). The clock then covers the whole ``run_build``: planning,
 both passes, shards, soup.json, statistics, report and plots.
 
-(b), (c1) and (c2) run back to back in each of ``--rounds`` rounds; a ratio is the median of its
+(b), (b2), (c1) and (c2) run back to back in each of ``--rounds`` rounds; a ratio is the median of its
 per-round ratios (the machine's load then hits both sides of each), seconds are medians.
 
 Targets: c1 >= 0.8 x b; c2 >= 1.8 x c1; peak worker RSS flat between the half-size and full-size
 twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 7 minutes on 2 cores)::
 
-    python benchmarks/build_throughput.py --episodes 600 --json benchmarks/out/build_throughput.json
+    python benchmarks/build_throughput.py --episodes 720 --json benchmarks/out/build_throughput.json
 """
 
 from __future__ import annotations
@@ -80,6 +81,28 @@ def bare_loop(frames: list[bytes]) -> tuple[int, float]:
     return len(frames), time.perf_counter() - t0
 
 
+_FRAMES: list[bytes] = []  # the frames the forked (b2) processes loop over (inherited, not pickled)
+
+
+def _loop_part(part: int) -> float:
+    return bare_loop(_FRAMES[part::2])[1]
+
+
+def bare_loop_2(frames: list[bytes]) -> float:
+    """Wall seconds of (b) split over two processes at once: the machine's own scaling to two busy
+    cores (shared caches, memory, the host), against which (c2)/(c1) can be read."""
+    import multiprocessing
+
+    _FRAMES[:] = frames
+    try:
+        with multiprocessing.get_context("fork").Pool(2) as pool:
+            t0 = time.perf_counter()
+            pool.map(_loop_part, [0, 1], chunksize=1)
+            return time.perf_counter() - t0
+    finally:
+        _FRAMES.clear()
+
+
 def our_build(manifest_path: Path, out: Path, workers: int, twin: str) -> dict[str, Any]:
     """Wall seconds (steady state), start-up seconds, phases, task CPU seconds, worker processes and
     peak worker RSS (KiB) of a fresh build on a local Ray with ``workers`` CPUs."""
@@ -137,8 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--episodes",
         type=int,
-        default=600,
-        help="episodes of the full-size twin (default 600: ~18k frames, so that (b), (c1) and (c2) each run ~20 s "
+        default=720,
+        help="episodes of the full-size twin (default 720: ~22k frames, so that (b), (c1) and (c2) each run ~20 s "
         "or more on 2 cores, as the target asks, and fixed costs do not decide the ratios)",
     )
     p.add_argument("--rounds", type=int, default=2, help="rounds of (b), (c1), (c2) (default 2; ratios: medians)")
@@ -168,24 +191,27 @@ def main(argv: list[str] | None = None) -> int:
         rounds: list[dict[str, Any]] = []
         for r in range(args.rounds):
             _, t_b = bare_loop(frames)
+            t_b2 = bare_loop_2(frames)
             c1 = our_build(man_full, work / "soup1", 1, twin_full)
             c2 = our_build(man_full, work / "soup2", 2, twin_full)
-            rounds.append({"b": t_b, "c1": c1, "c2": c2})
+            rounds.append({"b": t_b, "b2": t_b2, "c1": c1, "c2": c2})
             print(
-                f"round {r + 1}: b {t_b:.1f} s, c1 {c1['seconds']:.1f} s, c2 {c2['seconds']:.1f} s; "
-                f"c1/b {t_b / c1['seconds']:.2f}, c2/c1 {c1['seconds'] / c2['seconds']:.2f}",
+                f"round {r + 1}: b {t_b:.1f} s, b2 {t_b2:.1f} s, c1 {c1['seconds']:.1f} s, c2 {c2['seconds']:.1f} s; "
+                f"c1/b {t_b / c1['seconds']:.2f}, c2/c1 {c1['seconds'] / c2['seconds']:.2f}, b2/b {t_b / t_b2:.2f}",
                 flush=True,
             )
         c2h = our_build(paths["half"][1], work / "soup2h", 2, paths["half"][0])
         n_half = len(encoded_frames(paths["half"][0]))
         med = statistics.median
         t_b = med(x["b"] for x in rounds)
+        t_b2 = med(x["b2"] for x in rounds)
         t_c1 = med(x["c1"]["seconds"] for x in rounds)
         t_c2 = med(x["c2"]["seconds"] for x in rounds)
         t_c2h = c2h["seconds"]
         rate = {
             "a_bare_tfds": n_a / t_a,
             "b_decode_resize_encode": n / t_b,
+            "b2_same_in_2_processes": n / t_b2,
             "c1_build_1_worker": n / t_c1,
             "c2_build_2_workers": n / t_c2,
             "c2_half_size": n_half / t_c2h,
@@ -193,16 +219,18 @@ def main(argv: list[str] | None = None) -> int:
         per_round = {
             "c1/b": [x["b"] / x["c1"]["seconds"] for x in rounds],
             "c2/c1": [x["c1"]["seconds"] / x["c2"]["seconds"] for x in rounds],
+            "b2/b": [x["b"] / x["b2"] for x in rounds],
         }
         results.update(
             images=n,
             images_half=n_half,
             rounds=args.rounds,
-            seconds={"a": t_a, "b": t_b, "c1": t_c1, "c2": t_c2, "c2_half": t_c2h},
+            seconds={"a": t_a, "b": t_b, "b2": t_b2, "c1": t_c1, "c2": t_c2, "c2_half": t_c2h},
             images_per_s=rate,
             ratios={
                 "c1/b (target >= 0.8)": med(per_round["c1/b"]),
                 "c2/c1 (target >= 1.8)": med(per_round["c2/c1"]),
+                "b2/b (the machine's 2-process scaling)": med(per_round["b2/b"]),
                 "c1/a": rate["c1_build_1_worker"] / rate["a_bare_tfds"],
                 "c2/a": rate["c2_build_2_workers"] / rate["a_bare_tfds"],
             },
@@ -218,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                 "c2_half": c2h,
             },
             b_seconds_per_round=[x["b"] for x in rounds],
+            b2_seconds_per_round=[x["b2"] for x in rounds],
         )
     finally:
         if args.workdir is None:
