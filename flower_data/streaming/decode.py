@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import mmap
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -455,6 +456,18 @@ def _batch_tensors(batch: Mapping[str, Any]) -> list[tuple[str, str | None, torc
     return out
 
 
+def _private_mapping(nbytes: int) -> mmap.mmap:
+    """Anonymous memory of its own for one batch copy, not torch.empty's malloc: glibc moves repeated
+    allocations of this size onto its heap, where the small allocations between batches fragment
+    it, and the main process grew by 20-40 MB per 2-worker loader it ran (six in a row, measured);
+    a mapping goes back to the OS when the batch is freed. MAP_POPULATE faults its pages in with
+    the one call (1.1 ms per 4.8 MB copy against 2.2 ms touching them one by one; malloc 0.5)."""
+    populate = getattr(mmap, "MAP_POPULATE", 0)
+    if populate:
+        return mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | populate)
+    return mmap.mmap(-1, nbytes)
+
+
 def own_batch(batch: dict[str, Any]) -> dict[str, Any]:
     """The batch with its tensors moved out of their (shared) buffer into private memory of this
     process: one copy of the whole buffer, the tensors views of the copy at the same offsets. After
@@ -467,7 +480,7 @@ def own_batch(batch: dict[str, Any]) -> dict[str, Any]:
         copies = {(k, v): t.clone() for k, v, t in tensors}
     else:
         src = tensors[0][2].untyped_storage()
-        own = torch.empty(src.nbytes(), dtype=torch.uint8)
+        own = torch.frombuffer(_private_mapping(src.nbytes()), dtype=torch.uint8)
         # numpy's copy, not torch's: torch splits a copy this size over its intra-op threads, and
         # in the main process beside busy workers a thread's share waits for a core (a 4.8 MB copy
         # took 5.6 ms instead of 1).
