@@ -308,3 +308,42 @@ def test_keys_leave_a_damaged_unused_field_unread(damaged: Path) -> None:
     _edit(2, _nan("steps/action"))(damaged)
     out = _read_all(src, max_episodes=10, errors="skip", keys={"action"})
     assert [(e.index, e.reason) for e in out if isinstance(e, Skip)] == [(2, "nan_action")]
+
+
+def test_slice_from_mid_file_reads_from_its_offset(damaged: Path) -> None:
+    """A slice starting at record k is read from k's byte offset (earlier records are not read):
+    the offsets match the file's framing, slices of one record each equal the whole read, and damage
+    to an earlier record's payload costs only that record (its own slice reports it)."""
+    from flower_data.sources.rlds import _offset_of
+
+    first = factories.shard_files(damaged)[0]
+    frames = factories._record_offsets(first.read_bytes())  # (payload start, length) per record
+    assert [_offset_of(first, k) for k in range(len(frames))] == [start - 12 for start, _ in frames]
+    assert _offset_of(first, len(frames) + 1) is None
+    src = _src(damaged, "cmu")
+    whole = [e for e in _read_all(src, max_episodes=10)]
+    singles = _read_all(src, max_episodes=1)
+    assert [e.episode_id for e in singles] == [e.episode_id for e in whole]
+    for a, b in zip(singles, whole, strict=True):
+        assert isinstance(a, RawEpisode) and isinstance(b, RawEpisode)
+        np.testing.assert_array_equal(a.steps["action"], b.steps["action"])
+    factories.corrupt_tfrecord(first, record=1, mode="flip")
+    out = _read_all(src, max_episodes=1, errors="skip")
+    assert [type(e).__name__ for e in out] == [
+        "RawEpisode",
+        "Skip",
+        "RawEpisode",
+        "RawEpisode",
+        "RawEpisode",
+        "RawEpisode",
+    ]
+    assert isinstance(out[1], Skip) and out[1].reason == "corrupt_record"
+
+
+def test_slice_after_a_cut_in_the_file_is_lost_as_truncated(damaged: Path) -> None:
+    first = factories.shard_files(damaged)[0]
+    factories.corrupt_tfrecord(first, record=1, mode="truncate")
+    out = _read_all(_src(damaged, "cmu"), max_episodes=1, errors="skip")
+    assert [type(e).__name__ for e in out] == ["RawEpisode", "Skip", "Skip", "RawEpisode", "RawEpisode", "RawEpisode"]
+    assert all(isinstance(s, Skip) and s.reason == "corrupt_record" for s in out[1:3])
+    assert isinstance(out[2], Skip) and "truncated" in out[2].detail

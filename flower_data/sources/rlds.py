@@ -31,7 +31,9 @@ Text comes back as ``str`` (unicode arrays per step); encoded images as ``list[b
 Bad records: a record that does not parse (missing key, wrong dtype or shape, not an Example) is one ``Skip``;
 a damaged or truncated TFRecord file cannot be read past the damage, so the damaged record and
 every later episode of that file within the slice each get a ``corrupt_record`` Skip (their
-number is known from the split's shard lengths). Options: ``verify_images`` (bool, default
+number is known from the split's shard lengths). A slice that starts later in the file is read
+from its own byte offset, found from the earlier records' lengths alone: a damaged payload before
+it costs it nothing (that record's own slice reports it); a cut or a damaged length does. Options: ``verify_images`` (bool, default
 True) decodes every frame cheaply to check it (see ``_common.check_frames``).
 
 TensorFlow runs on CPU only: GPUs are hidden from it before its first op.
@@ -148,16 +150,58 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _records(tf: Any, path: Path, start: int) -> Iterator[bytes]:
-    """The serialized records of one TFRecord file from record ``start`` on (earlier ones are read
-    and dropped: the format has no index). Errors (a missing, damaged or cut file) surface at the
-    first ``next`` that meets them, as with ``tf.data``.
+def _offset_of(path: Path, record: int) -> int | None:
+    """Byte offset of record ``record`` of a TFRecord file, found by reading only each earlier
+    record's 8-byte length and seeking past its payload; None when the file ends first.
 
-    TensorFlow's plain record iterator rather than ``tf.data.TFRecordDataset(path).skip(a)``: a
+    Hand-written because neither TensorFlow nor TFDS can start a file at a record: both read and
+    drop every earlier record (a slice from record 30 of a libero file read 12 MB it did not use,
+    the statistics pass's largest cost). The framing is TFRecord's documented one: length (uint64
+    LE), masked CRC of the length, payload, masked CRC of the payload. The skipped records' CRCs are
+    not checked here: each is checked by the task whose slice it is in, and a damaged length sends
+    this scan to a wrong offset, where TensorFlow's reader then fails its length CRC."""
+    offset = 0
+    with open(path, "rb") as f:
+        for _ in range(record):
+            head = f.read(8)
+            if len(head) < 8:
+                return None
+            offset += 8 + 4 + int.from_bytes(head, "little") + 4
+            f.seek(offset)
+    return offset if offset <= os.path.getsize(path) else None
+
+
+def _random_reader(path: Path) -> Any:
+    """TensorFlow's random-access record reader (``read(offset) -> (record, next offset)``, both CRCs
+    checked), None where this TensorFlow lacks it (it is not in the public ``tf`` namespace)."""
+    try:
+        from tensorflow.python.lib.io.tf_record import tf_record_random_reader
+    except ImportError:
+        return None
+    return tf_record_random_reader(str(path))
+
+
+def _records(tf: Any, path: Path, start: int) -> Iterator[bytes]:
+    """The serialized records of one TFRecord file from record ``start`` on. Errors (a missing,
+    damaged or cut file) surface at the first ``next`` that meets them, as with ``tf.data``.
+
+    From record 0: TensorFlow's plain record iterator rather than ``tf.data.TFRecordDataset``: a
     dataset's setup (graph functions traced for it, the iterator) costs about 12 ms of CPU per
     file read, once per task and pass; this iterator costs next to nothing to open (measured on 4
     files of 10 libero episodes: opening and reading all records 12 ms against 67 ms). It is the v1 API
-    (``tf.compat.v1.io.tf_record_iterator``, marked deprecated but kept in TF 2)."""
+    (``tf.compat.v1.io.tf_record_iterator``, marked deprecated but kept in TF 2). From a later
+    record: its offset (``_offset_of``), then TensorFlow's random-access reader from there."""
+    reader = _random_reader(path) if start > 0 else None
+    if reader is not None:
+        offset = _offset_of(path, start)
+        if offset is None:
+            return  # fewer records than the split info lists: the caller reports the truncation
+        while True:
+            try:
+                record, offset = reader.read(offset)
+            except IndexError:  # the reader's end of file
+                return
+            yield bytes(record)
     it = tf.compat.v1.io.tf_record_iterator(str(path))
     for _ in range(start):
         if next(it, None) is None:
