@@ -137,7 +137,12 @@ def our_build(manifest_path: Path, out: Path, workers: int, twin: str) -> dict[s
         load0 = os.getloadavg()[0]
         t0 = time.perf_counter()
         res = run_build(
-            manifest, BuildOptions(output=str(out), max_episodes_per_task=20), RayExecutor(), log=lambda s: None
+            # The build's default task size (64 episodes), as build_soup.py runs it: 12 tasks per
+            # pass on the full twin, an even 6 per worker with 2 workers.
+            manifest,
+            BuildOptions(output=str(out)),
+            RayExecutor(),
+            log=lambda s: None,
         )
         wall = time.perf_counter() - t0
         return {
