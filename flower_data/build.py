@@ -63,7 +63,9 @@ from flower_data.stats import ArrayStats, RunningStats
 #: the entry does not use no longer skips its episode.
 #: 4: a statistics task updates its RunningStats with blocks of episodes (``_StatsBlock``), not one
 #: episode at a time: its mean and std round differently in the last bits.
-BUILD_FORMAT = 4
+#: 5: zarr and LIBERO HDF5 sources, too, read only the fields the entry can use (``keys`` is part of
+#: the Source protocol), so a damaged field the entry does not use no longer skips its episode.
+BUILD_FORMAT = 5
 #: Rows a statistics task gathers before one RunningStats.update (bounded: 4096 x D float64).
 STATS_BLOCK_ROWS = 4096
 #: Bins of the per-dimension histograms of normalised actions in the report.
@@ -173,25 +175,21 @@ def _source(entry: DatasetEntry) -> Source:
     return _SOURCES[key]
 
 
-def read_keys(src: Source, entry: DatasetEntry, *, images: bool) -> dict[str, Any]:
-    """``read()`` keyword arguments that limit the parse to the step fields the entry can use, for
-    readers that take ``keys`` (RLDS; each parsed feature costs TensorFlow ops per episode), else {}.
+def read_keys(src: Source, entry: DatasetEntry, *, images: bool) -> set[str]:
+    """The step fields the entry can use, for ``read(keys=...)``: each read field costs (RLDS: a
+    parse per feature and episode; zarr and HDF5: an array read), and the statistics pass needs
+    three of a dataset's eleven.
 
     A field is used when its key is one the entry names (``action``, ``proprio``, ``language``,
     ``transform_options.proprio_extra``, with ``images`` the mapped views) or extends one with
     ``/`` or ``_``: transforms read fields under the action key (fractal ``action/world_vector``,
     droid ``action_dict/...``) and numbered instructions (droid ``language_instruction_2``)."""
-    import inspect
-
-    if "keys" not in inspect.signature(src.read).parameters:
-        return {}
     names = {entry.action, entry.language, *(entry.transform_options or {}).get("proprio_extra", ())}
     if entry.proprio is not None:
         names.add(entry.proprio)
     if images:
         names.update(entry.images.values())
-    keys = {k for k in src.step_keys() if any(k == n or k.startswith((f"{n}/", f"{n}_")) for n in names)}
-    return {"keys": keys}
+    return {k for k in src.step_keys() if any(k == n or k.startswith((f"{n}/", f"{n}_")) for n in names)}
 
 
 def _read_json(path: Path) -> Any | None:
@@ -238,7 +236,7 @@ def _stats_episodes(ctx: BuildContext, task: BuildTask) -> Iterator[Episode | Sk
     # Without the image mapping, standardisation neither asks for the (unread) frames nor checks them.
     no_images = replace(entry, images={})
     src = _source(entry)
-    for raw in src.read(task.part, images=False, errors="skip", **read_keys(src, entry, images=False)):
+    for raw in src.read(task.part, images=False, errors="skip", keys=read_keys(src, entry, images=False)):
         if isinstance(raw, Skip):
             yield raw
             continue
@@ -561,7 +559,7 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
     skips: list[Skip] = []
     hist = np.zeros((space.dim, len(HIST_EDGES) - 1), dtype=np.int64)
     seen: list[int] = []
-    for raw in src.read(task.part, images=True, errors="skip", **read_keys(src, entry, images=True)):
+    for raw in src.read(task.part, images=True, errors="skip", keys=read_keys(src, entry, images=True)):
         if raw.index not in lengths:
             continue  # skipped by the statistics pass
         seen.append(raw.index)

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import io
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -55,14 +56,13 @@ class FakeSource:
             for s in range(0, n, max_episodes)
         ]
 
-    def read(self, part: ReadSlice, *, images: bool = True, errors: str = "raise") -> Iterator[RawEpisode | Skip]:
+    def read(
+        self, part: ReadSlice, *, images: bool = True, errors: str = "raise", keys: Collection[str] | None = None
+    ) -> Iterator[RawEpisode | Skip]:
         FakeSource.reads.append((part.label(), images))
         for ep in self.episodes[part.start : part.stop]:
-            if images:
-                yield ep
-            else:
-                steps = {k: v for k, v in ep.steps.items() if k != "image"}
-                yield RawEpisode(dataset=ep.dataset, index=ep.index, episode_id=ep.episode_id, steps=steps)
+            steps = {k: v for k, v in ep.steps.items() if (images or k != "image") and (keys is None or k in keys)}
+            yield replace(ep, steps=steps)
 
 
 def jpeg(img: np.ndarray) -> bytes:

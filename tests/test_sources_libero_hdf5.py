@@ -146,3 +146,19 @@ def test_unopenable_file_and_missing_problem_info(tmp_path: Path, copy: Path) ->
         del f["data"].attrs["problem_info"]
     with pytest.raises(ValueError, match="problem_info"):
         LiberoHdf5Source("libero", str(copy))
+
+
+def test_keys_read_only_those_fields(task_file: Path) -> None:
+    """``keys`` reads and returns only the named fields, with a full read's values; the instruction
+    alone still has one entry per step; an unknown key is an error naming the dataset."""
+    full = _read(task_file)
+    some = _read(task_file, keys={"actions", "language_instruction"})
+    only_text = _read(task_file, keys={"language_instruction"})
+    for a, b, c in zip(full, some, only_text, strict=True):
+        assert isinstance(a, RawEpisode) and isinstance(b, RawEpisode) and isinstance(c, RawEpisode)
+        assert set(b.steps) == {"actions", "language_instruction"} and set(c.steps) == {"language_instruction"}
+        np.testing.assert_array_equal(b.steps["actions"], a.steps["actions"])
+        assert list(b.steps["language_instruction"]) == list(a.steps["language_instruction"])
+        assert list(c.steps["language_instruction"]) == list(a.steps["language_instruction"])
+    with pytest.raises(ValueError, match=r"'libero'.*\['nope'\]"):
+        _read(task_file, keys={"nope"})

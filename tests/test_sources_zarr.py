@@ -151,3 +151,23 @@ def test_not_a_store_and_bad_episode_ends(tmp_path: Path, copy: Path) -> None:
         ZarrSource("kitchen", str(copy))
     with pytest.raises(ValueError, match="one split"):
         ZarrSource("kitchen", str(copy), split="val")
+
+
+def test_keys_read_only_those_fields(store: Path, copy: Path) -> None:
+    """``keys`` reads and returns only the named fields, with a full read's values; a damaged array
+    it does not name no longer costs the episode; an unknown key is an error naming the dataset."""
+    full = _read(store)
+    some = _read(store, keys={"action", "language_instruction"})
+    only_action = _read(store, keys={"action"})
+    for a, b, c in zip(full, some, only_action, strict=True):
+        assert isinstance(a, RawEpisode) and isinstance(b, RawEpisode) and isinstance(c, RawEpisode)
+        assert set(b.steps) == {"action", "language_instruction"} and set(c.steps) == {"action"}
+        np.testing.assert_array_equal(b.steps["action"], a.steps["action"])
+        assert list(b.steps["language_instruction"]) == list(a.steps["language_instruction"])
+    state = _data(copy, "joint_state")
+    state[0, 0] = np.inf  # episode 0
+    _rewrite(copy, "data/joint_state", state)
+    assert isinstance(_read(copy, errors="skip")[0], Skip)
+    assert isinstance(_read(copy, errors="skip", keys={"action"})[0], RawEpisode)
+    with pytest.raises(ValueError, match=r"'kitchen'.*\['nope'\]"):
+        _read(store, keys={"nope"})

@@ -12,7 +12,7 @@ user who only streams shards never imports TensorFlow.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from typing import Any, Literal, Protocol
 
 from flower_data.episode import RawEpisode, ReadSlice, Skip
@@ -37,9 +37,12 @@ class Source(Protocol):
         """Cover the split with slices of at most ``max_episodes`` episodes, aligned to files."""
         ...
 
-    def read(self, part: ReadSlice, *, images: bool = True, errors: Errors = "raise") -> Iterator[RawEpisode | Skip]:
+    def read(
+        self, part: ReadSlice, *, images: bool = True, errors: Errors = "raise", keys: Collection[str] | None = None
+    ) -> Iterator[RawEpisode | Skip]:
         """Episodes of ``part`` in order. ``images=False`` leaves image fields out (statistics
-        pass). With ``errors="skip"`` bad episodes come back as ``Skip`` records; with
+        pass); ``keys`` (step field names, None = all) reads and returns only those fields (an
+        unknown name is a ValueError naming the dataset). With ``errors="skip"`` bad episodes come back as ``Skip`` records; with
         ``"raise"`` as ``EpisodeError`` naming dataset, file, episode and field."""
         ...
 

@@ -18,7 +18,7 @@ Reasons (``Skip.reason`` / ``EpisodeError.reason``), counted per reason in the b
 from __future__ import annotations
 
 import io
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -144,6 +144,24 @@ def guarded(errors: str, index: int, make: Callable[[], RawEpisode]) -> Iterator
         yield e.to_skip(index)
         return
     yield ep
+
+
+def check_keys(
+    dataset: str, path: str, step_keys: Collection[str], keys: Collection[str] | None
+) -> frozenset[str] | None:
+    """``read(keys=...)`` checked against the source's step fields (None = all of them)."""
+    if keys is None:
+        return None
+    if isinstance(keys, str):
+        raise ValueError(f"dataset {dataset!r}: read(keys=...) takes a collection of step keys, not a str")
+    wanted = frozenset(keys)
+    unknown = wanted - set(step_keys)
+    if unknown:
+        raise ValueError(
+            f"dataset {dataset!r}: read(keys=...) names step fields {sorted(unknown)} that {path} "
+            f"does not have; its step fields: {sorted(step_keys)}"
+        )
+    return wanted
 
 
 def check_errors_arg(errors: str) -> None:

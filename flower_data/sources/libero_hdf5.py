@@ -20,14 +20,21 @@ A file that cannot be opened, or lacks ``problem_info``, fails at plan time (Val
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
-from flower_data.sources._common import StepSpec, check_episode, check_errors_arg, check_options, episode_ranges
+from flower_data.sources._common import (
+    StepSpec,
+    check_episode,
+    check_errors_arg,
+    check_keys,
+    check_options,
+    episode_ranges,
+)
 
 LANGUAGE_KEY = "language_instruction"
 
@@ -115,13 +122,20 @@ class LiberoHdf5Source:
             for name, a, b in episode_ranges(self.dataset, counts, max_episodes)
         ]
 
-    def read(self, part: ReadSlice, *, images: bool = True, errors: str = "raise") -> Iterator[RawEpisode | Skip]:
+    def read(
+        self, part: ReadSlice, *, images: bool = True, errors: str = "raise", keys: Collection[str] | None = None
+    ) -> Iterator[RawEpisode | Skip]:
         check_errors_arg(errors)
+        wanted = check_keys(self.dataset, self.path, self.step_specs, keys)
         if part.stop > self.num_episodes():
             raise ValueError(
                 f"dataset {self.dataset!r}: slice {part.label()} runs past the {self.num_episodes()} episodes"
             )
-        specs = {k: s for k, s in self.step_specs.items() if images or s.kind != "image"}
+        specs = {
+            k: s
+            for k, s in self.step_specs.items()
+            if (images or s.kind != "image") and (wanted is None or k in wanted)
+        }
         offset = 0
         for path, demos, instruction, info in self._files():
             a, b = max(part.start, offset), min(part.stop, offset + len(demos))
@@ -158,8 +172,11 @@ class LiberoHdf5Source:
                 raise EpisodeError(
                     self.dataset, episode_id, key, "corrupt_record", f"unreadable: {type(e).__name__}: {e}"
                 ) from None
-        length = max((len(v) for v in steps.values()), default=0)
-        steps[LANGUAGE_KEY] = np.array([instruction] * length, dtype=str)
+        if LANGUAGE_KEY in specs:  # one instruction per demo, repeated over its steps
+            length = max((len(v) for v in steps.values()), default=None)
+            if length is None:  # no other field read: the steps counted from the arrays' shapes
+                length = max((group[k].shape[0] for k in self.step_specs if k in group), default=0)
+            steps[LANGUAGE_KEY] = np.array([instruction] * length, dtype=str)
         check_episode(self.dataset, episode_id, steps, specs)
         return RawEpisode(
             dataset=self.dataset,

@@ -57,6 +57,7 @@ from flower_data.sources._common import (
     StepSpec,
     check_episode,
     check_errors_arg,
+    check_keys,
     check_options,
     episode_ranges,
     flatten,
@@ -276,20 +277,6 @@ class RldsSource:
 
     # -- reading -------------------------------------------------------------------------------
 
-    def _check_keys(self, keys: Collection[str] | None) -> frozenset[str] | None:
-        if keys is None:
-            return None
-        if isinstance(keys, str):
-            raise ValueError(f"dataset {self.dataset!r}: read(keys=...) takes a collection of step keys, not a str")
-        wanted = frozenset(keys)
-        unknown = wanted - set(self.step_specs)
-        if unknown:
-            raise ValueError(
-                f"dataset {self.dataset!r}: read(keys=...) names step fields {sorted(unknown)} that {self.path} "
-                f"does not have; its step fields: {sorted(self.step_specs)}"
-            )
-        return wanted
-
     def _reader(self, images: bool, keys: frozenset[str] | None = None) -> Any:
         """The features to parse a record with, for ``images`` and the step ``keys`` (None = all)."""
         if (images, keys) not in self._readers:
@@ -422,7 +409,7 @@ class RldsSource:
         """The slice's episodes (or their Skips); ``keys`` = the step fields to parse (None = all, see
         the module docstring); ``images=False`` leaves image fields out whether or not ``keys`` names them."""
         check_errors_arg(errors)
-        wanted = self._check_keys(keys)
+        wanted = check_keys(self.dataset, self.path, self.step_specs, keys)
         if part.split != self.split or part.format != self.format:
             raise ValueError(
                 f"dataset {self.dataset!r}: slice {part.label()} is not of this {self.format} split {self.split!r}"

@@ -20,13 +20,20 @@ for an episode's range and an unreadable chunk are per-episode problems (see ``_
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Collection, Iterator, Mapping
 from typing import Any
 
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
-from flower_data.sources._common import StepSpec, check_episode, check_errors_arg, check_options, episode_ranges
+from flower_data.sources._common import (
+    StepSpec,
+    check_episode,
+    check_errors_arg,
+    check_keys,
+    check_options,
+    episode_ranges,
+)
 
 LANGUAGE_KEY = "language_instruction"
 
@@ -100,27 +107,35 @@ class ZarrSource:
     def _bounds(self, i: int) -> tuple[int, int]:
         return (int(self._ends[i - 1]) if i > 0 else 0), int(self._ends[i])
 
-    def read(self, part: ReadSlice, *, images: bool = True, errors: str = "raise") -> Iterator[RawEpisode | Skip]:
+    def read(
+        self, part: ReadSlice, *, images: bool = True, errors: str = "raise", keys: Collection[str] | None = None
+    ) -> Iterator[RawEpisode | Skip]:
         check_errors_arg(errors)
+        wanted = check_keys(self.dataset, self.path, self.step_specs, keys)
         if part.stop > self.num_episodes():
             raise ValueError(
                 f"dataset {self.dataset!r}: slice {part.label()} runs past the {self.num_episodes()} episodes"
             )
         if part.num_episodes == 0:
             return
-        keys = [k for k, s in self.step_specs.items() if k != LANGUAGE_KEY and (images or s.kind != "image")]
+        language = wanted is None or LANGUAGE_KEY in wanted
+        arrays = [
+            k
+            for k, s in self.step_specs.items()
+            if k != LANGUAGE_KEY and (images or s.kind != "image") and (wanted is None or k in wanted)
+        ]
         lo, hi = self._bounds(part.start)[0], self._bounds(part.stop - 1)[1]
         blocks: dict[str, np.ndarray | None] = {}
-        for key in keys:
+        for key in arrays:
             try:
                 blocks[key] = np.asarray(self._arrays[key][lo:hi])
             except Exception:  # an unreadable chunk: find the affected episodes one by one below
                 blocks[key] = None
-        specs = {k: self.step_specs[k] for k in keys}
+        specs = {k: self.step_specs[k] for k in arrays}
         for i in range(part.start, part.stop):
             episode_id = f"episode {i}"
             try:
-                yield self._episode(i, episode_id, lo, keys, blocks, specs)
+                yield self._episode(i, episode_id, lo, arrays, blocks, specs, language)
             except EpisodeError as e:
                 if errors == "raise":
                     raise
@@ -134,6 +149,7 @@ class ZarrSource:
         keys: list[str],
         blocks: Mapping[str, np.ndarray | None],
         specs: Mapping[str, StepSpec],
+        language: bool = True,
     ) -> RawEpisode:
         s, e = self._bounds(i)
         steps: dict[str, Any] = {}
@@ -152,7 +168,8 @@ class ZarrSource:
                     "corrupt_record",
                     f"data/{key}[{s}:{e}] unreadable: {type(err).__name__}: {err}",
                 ) from None
-        steps[LANGUAGE_KEY] = np.array([self._language[i]] * (e - s), dtype=str)
+        if language:
+            steps[LANGUAGE_KEY] = np.array([self._language[i]] * (e - s), dtype=str)
         check_episode(self.dataset, episode_id, steps, specs)
         return RawEpisode(
             dataset=self.dataset,
