@@ -28,13 +28,14 @@ Keys: step fields flattened as ``observation/image_0``, ``action``, ``action_dic
 episode fields (everything but ``steps``) as ``episode_metadata/file_path``, ``aspects/success``.
 Text comes back as ``str`` (unicode arrays per step); encoded images as ``list[bytes]``.
 
-Bad records: a record that does not parse (missing key, wrong dtype or shape, not an Example) is one ``Skip``;
-a damaged or truncated TFRecord file cannot be read past the damage, so the damaged record and
+Bad records: a record that does not parse (missing key, wrong dtype or shape, not an Example) is one
+``Skip``; a damaged or truncated TFRecord file cannot be read past the damage, so the damaged record and
 every later episode of that file within the slice each get a ``corrupt_record`` Skip (their
 number is known from the split's shard lengths). A slice that starts later in the file is read
 from its own byte offset, found from the earlier records' lengths alone: a damaged payload before
-it costs it nothing (that record's own slice reports it); a cut or a damaged length does. Options: ``verify_images`` (bool, default
-True) decodes every frame cheaply to check it (see ``_common.check_frames``).
+it costs it nothing (that record's own slice reports it); a cut or a damaged length does.
+Options: ``verify_images`` (bool, default True) decodes every frame cheaply to check it (see
+``_common.check_frames``).
 
 TensorFlow runs on CPU only: GPUs are hidden from it before its first op.
 """
@@ -186,28 +187,28 @@ def _records(tf: Any, path: Path, start: int) -> Iterator[bytes]:
     """The serialized records of one TFRecord file from record ``start`` on. Errors (a missing,
     damaged or cut file) surface at the first ``next`` that meets them, as with ``tf.data``.
 
-    From record 0: TensorFlow's plain record iterator rather than ``tf.data.TFRecordDataset``: a
-    dataset's setup (graph functions traced for it, the iterator) costs about 12 ms of CPU per
-    file read, once per task and pass; this iterator costs next to nothing to open (measured on 4
-    files of 10 libero episodes: opening and reading all records 12 ms against 67 ms). It is the v1 API
-    (``tf.compat.v1.io.tf_record_iterator``, marked deprecated but kept in TF 2). From a later
-    record: its offset (``_offset_of``), then TensorFlow's random-access reader from there."""
-    reader = _random_reader(path) if start > 0 else None
-    if reader is not None:
-        offset = _offset_of(path, start)
-        if offset is None:
-            return  # fewer records than the split info lists: the caller reports the truncation
-        while True:
-            try:
-                record, offset = reader.read(offset)
-            except IndexError:  # the reader's end of file
-                return
-            yield bytes(record)
-    it = tf.compat.v1.io.tf_record_iterator(str(path))
-    for _ in range(start):
-        if next(it, None) is None:
-            return  # fewer records than the split info lists: the caller reports the truncation
-    yield from it
+    TensorFlow's random-access reader from the record's offset (``_offset_of``), as fast per record
+    as its plain iterator (0.23 ms per 420 kB libero record, both) and far cheaper to open than a
+    ``tf.data.TFRecordDataset`` (whose setup costs about 12 ms of CPU per file, task and pass).
+    Where a TensorFlow lacks that reader: its v1 record iterator, reading and dropping the records
+    before ``start``."""
+    reader = _random_reader(path)
+    if reader is None:
+        it = tf.compat.v1.io.tf_record_iterator(str(path))
+        for _ in range(start):
+            if next(it, None) is None:
+                return  # fewer records than the split info lists: the caller reports the truncation
+        yield from it
+        return
+    offset = _offset_of(path, start)
+    if offset is None:
+        return  # fewer records than the split info lists: the caller reports the truncation
+    while True:
+        try:
+            record, offset = reader.read(offset)
+        except IndexError:  # the reader's end of file
+            return
+        yield record
 
 
 class RldsSource:

@@ -175,10 +175,10 @@ def _leaf(feature: Any, key: str, name: str, in_steps: bool, spec: Any) -> Field
 
 
 def fast_parser(reading: Any) -> tuple[FastParser | None, str]:
-    """A ``FastParser`` for the reader ``reading`` (a ``FeaturesDict`` of ``steps`` as a
-        ``Sequence`` plus the episode features, see ``RldsSource._reader``), or None and the reason
-        the fast parse does not mirror it. Fields come in the order ``deserialize_example`` returns
-    them: keys sorted at each level (TFDS rebuilds its nested dicts through ``tree``, which sorts)."""
+    """A ``FastParser`` for the reader ``reading`` (a ``FeaturesDict`` of ``steps`` as a ``Sequence``
+    plus the episode features, see ``RldsSource._reader``), or None and the reason the fast parse
+    does not mirror it. Fields come in the order ``deserialize_example`` returns them: keys sorted
+    at each level (TFDS rebuilds its nested dicts through ``tree``, which sorts)."""
     import tensorflow_datasets as tfds
 
     f = tfds.features
