@@ -36,6 +36,14 @@ def _src(path: Path, name: str = "ds") -> RldsSource:
     return src
 
 
+#: What a read of the six-episode ``damaged`` fixture gives when record 1 alone is bad.
+SECOND_SKIPPED = ["RawEpisode", "Skip", "RawEpisode", "RawEpisode", "RawEpisode", "RawEpisode"]
+
+
+def _kinds(out: list[RawEpisode | Skip]) -> list[str]:
+    return [type(e).__name__ for e in out]
+
+
 def _read_all(src: RldsSource, max_episodes: int = 2, **kw: Any) -> list[RawEpisode | Skip]:
     return [e for part in src.plan(max_episodes) for e in src.read(part, **kw)]
 
@@ -247,14 +255,7 @@ def test_bad_record_raises_or_is_skipped(damaged: Path, case: str) -> None:
     src = _src(damaged, "cmu")
     shard0 = factories.shard_files(damaged)[0].name
     out = _read_all(src, max_episodes=10, errors="skip")
-    assert [type(e).__name__ for e in out] == [
-        "RawEpisode",
-        "Skip",
-        "RawEpisode",
-        "RawEpisode",
-        "RawEpisode",
-        "RawEpisode",
-    ]
+    assert _kinds(out) == SECOND_SKIPPED
     skip = out[1]
     assert isinstance(skip, Skip) and skip.reason == reason and skip.field == field and skip.index == 1
     assert skip.episode_id == f"{shard0} #1"
@@ -277,7 +278,7 @@ def test_corrupt_tfrecord_loses_the_rest_of_that_file_only(damaged: Path, mode: 
     factories.corrupt_tfrecord(factories.shard_files(damaged)[0], record=1, mode=mode)  # type: ignore[arg-type]
     src = _src(damaged, "cmu")
     out = _read_all(src, max_episodes=10, errors="skip")
-    assert [type(e).__name__ for e in out] == ["RawEpisode", "Skip", "Skip", "RawEpisode", "RawEpisode", "RawEpisode"]
+    assert _kinds(out) == ["RawEpisode", "Skip", "Skip", "RawEpisode", "RawEpisode", "RawEpisode"]
     for s in out[1:3]:
         assert isinstance(s, Skip) and s.reason == "corrupt_record" and "2 episode(s) of this slice lost" in s.detail
     # Slices of the undamaged file never touch the damaged one.
@@ -321,7 +322,7 @@ def test_slice_from_mid_file_reads_from_its_offset(damaged: Path) -> None:
     assert [_offset_of(first, k) for k in range(len(frames))] == [start - 12 for start, _ in frames]
     assert _offset_of(first, len(frames) + 1) is None
     src = _src(damaged, "cmu")
-    whole = [e for e in _read_all(src, max_episodes=10)]
+    whole = _read_all(src, max_episodes=10)
     singles = _read_all(src, max_episodes=1)
     assert [e.episode_id for e in singles] == [e.episode_id for e in whole]
     for a, b in zip(singles, whole, strict=True):
@@ -329,14 +330,7 @@ def test_slice_from_mid_file_reads_from_its_offset(damaged: Path) -> None:
         np.testing.assert_array_equal(a.steps["action"], b.steps["action"])
     factories.corrupt_tfrecord(first, record=1, mode="flip")
     out = _read_all(src, max_episodes=1, errors="skip")
-    assert [type(e).__name__ for e in out] == [
-        "RawEpisode",
-        "Skip",
-        "RawEpisode",
-        "RawEpisode",
-        "RawEpisode",
-        "RawEpisode",
-    ]
+    assert _kinds(out) == SECOND_SKIPPED
     assert isinstance(out[1], Skip) and out[1].reason == "corrupt_record"
 
 
@@ -344,6 +338,6 @@ def test_slice_after_a_cut_in_the_file_is_lost_as_truncated(damaged: Path) -> No
     first = factories.shard_files(damaged)[0]
     factories.corrupt_tfrecord(first, record=1, mode="truncate")
     out = _read_all(_src(damaged, "cmu"), max_episodes=1, errors="skip")
-    assert [type(e).__name__ for e in out] == ["RawEpisode", "Skip", "Skip", "RawEpisode", "RawEpisode", "RawEpisode"]
+    assert _kinds(out) == ["RawEpisode", "Skip", "Skip", "RawEpisode", "RawEpisode", "RawEpisode"]
     assert all(isinstance(s, Skip) and s.reason == "corrupt_record" for s in out[1:3])
     assert isinstance(out[2], Skip) and "truncated" in out[2].detail

@@ -39,8 +39,9 @@ def test_batch_contract_values(soup: Soup) -> None:
     robot = {"arm": "WidowX", "franka": "Franka"}
     dmax = max(s.dim for s in soup.index.action_spaces)
     for batch in itertools.islice(loader, 3):
-        assert set(batch) >= {
+        assert set(batch) == {
             "images",
+            "image_mask",
             "language",
             "prompt",
             "actions",

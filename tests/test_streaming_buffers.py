@@ -58,9 +58,10 @@ def test_held_batches_survive_buffer_reuse(soup: Soup, workers: int) -> None:
             assert torch.equal(tx[k], ty[k]), (b, k)
     ring = kw["prefetch_factor"] + 2
     slots = list(loader._slots)
+    # In the ring after start-up (none needed a buffer outside it), and more batches in ring slots
+    # than there are slots: buffers were refilled while the test held every batch.
     assert len(slots) == 24 and all(0 <= s < ring for s in slots[-12:]), slots
-    # Refills happened: the 24 batches lived in at most ring buffers per worker.
-    assert len({(i % workers, s) for i, s in enumerate(slots) if s >= 0}) <= ring * workers
+    assert sum(s >= 0 for s in slots) > ring * workers, slots
 
 
 def test_ring_refills_only_released_slots() -> None:

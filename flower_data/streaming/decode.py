@@ -469,31 +469,22 @@ def _private_mapping(nbytes: int) -> mmap.mmap:
 
 
 def own_batch(batch: dict[str, Any]) -> dict[str, Any]:
-    """The batch with its tensors moved out of their (shared) buffer into private memory of this
+    """The batch with its tensors moved out of their one (shared) buffer into private memory of this
     process: one copy of the whole buffer, the tensors views of the copy at the same offsets. After
     it nothing the caller gets refers to the old buffer, which its worker may then refill."""
     tensors = _batch_tensors(batch)
-    if not tensors:
-        return batch
-    storages = {t.untyped_storage().data_ptr() for _, _, t in tensors}
-    if len(storages) != 1:  # not one buffer (e.g. pinned per tensor): copy each
-        copies = {(k, v): t.clone() for k, v, t in tensors}
-    else:
-        src = tensors[0][2].untyped_storage()
-        own = torch.frombuffer(_private_mapping(src.nbytes()), dtype=torch.uint8)
-        # numpy's copy, not torch's: torch splits a copy this size over its intra-op threads, and
-        # in the main process beside busy workers a thread's share waits for a core (a 4.8 MB copy
-        # took 5.6 ms instead of 1).
-        np.copyto(own.numpy(), torch.empty(0, dtype=torch.uint8).set_(src).numpy())
-        st = own.untyped_storage()
-        copies = {
-            (k, v): torch.empty(0, dtype=t.dtype).set_(st, t.storage_offset(), t.size(), t.stride())
-            for k, v, t in tensors
-        }
+    src = tensors[0][2].untyped_storage()
+    assert all(t.untyped_storage().data_ptr() == src.data_ptr() for _, _, t in tensors)  # empty_batch's layout
+    own = torch.frombuffer(_private_mapping(src.nbytes()), dtype=torch.uint8)
+    # numpy's copy, not torch's: torch splits a copy this size over its intra-op threads, and in the
+    # main process beside busy workers a thread's share waits for a core (5.6 ms for 4.8 MB, not 1).
+    np.copyto(own.numpy(), torch.empty(0, dtype=torch.uint8).set_(src).numpy())
+    st = own.untyped_storage()
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in batch.items()}
-    for (k, v), t in copies.items():
-        if v is None:
-            out[k] = t
+    for k, view, t in tensors:
+        copy = torch.empty(0, dtype=t.dtype).set_(st, t.storage_offset(), t.size(), t.stride())
+        if view is None:
+            out[k] = copy
         else:
-            out[k][v] = t
+            out[k][view] = copy
     return out
