@@ -286,6 +286,7 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
     entry, space = ctx.entry(task.dataset), ctx.space(task.dataset)
     action = _StatsBlock(RunningStats(space.dim))
     proprio: _StatsBlock | None = None
+    first_proprio = ""  # the episode that set the proprio width
     kept: list[list[int]] = []  # [episode index, length]
     skips: list[dict[str, Any]] = []
     for ep in _stats_episodes(ctx, task):
@@ -296,6 +297,13 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
         if ep.proprio is not None:
             if proprio is None:
                 proprio = _StatsBlock(RunningStats(ep.proprio.shape[1]))
+                first_proprio = ep.episode_id
+            elif ep.proprio.shape[1] != proprio.stats.dim:
+                raise BuildError(
+                    f"dataset {task.dataset!r}, episode {ep.episode_id}, field {entry.proprio!r}: proprio has "
+                    f"{ep.proprio.shape[1]} dims, episode {first_proprio} of the same task {proprio.stats.dim}; "
+                    "a dataset's proprio must have one width (map it with a transform)"
+                )
             proprio.add(ep.proprio)
         kept.append([ep.index, ep.length])
     part = {
@@ -341,6 +349,11 @@ class DatasetStats:
         self.action = a if self.action is None else self.action.merge(a)
         if part["proprio"] is not None:
             p = RunningStats.from_dict(part["proprio"])
+            if self.proprio is not None and p.dim != self.proprio.dim:
+                raise BuildError(
+                    f"dataset {self.dataset!r}: proprio has {p.dim} dims in task {part['task_id']} and "
+                    f"{self.proprio.dim} in the tasks before it; a dataset's proprio must have one width"
+                )
             self.proprio = p if self.proprio is None else self.proprio.merge(p)
         self.episodes += len(part["episodes"])
         self.samples += sum(length for _, length in part["episodes"])

@@ -113,6 +113,8 @@ def make_episode(
         steps["image"][0] = jpeg(frame(rng, FRAME_H + 2, FRAME_W))
     elif bad == "missing_image":
         del steps["image"]
+    elif bad == "proprio_width" and proprio_dim:
+        steps["state"] = rng.uniform(-2, 2, size=(length, proprio_dim + 1)).astype(np.float32)
     elif bad == "too_short":
         steps = {k: v[:1] for k, v in steps.items()}
     return RawEpisode(dataset=dataset, index=index, episode_id=f"{dataset} #{index}", steps=steps)

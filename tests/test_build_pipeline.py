@@ -228,3 +228,19 @@ def test_copy_of_build_verifies_elsewhere(tmp_path: Path) -> None:
     shutil.copytree(tmp_path / "a", tmp_path / "moved")
     res = build(tmp_path, "moved")
     assert all(r.reused_shards == len(load_soup(tmp_path / "moved").dataset(r.name).shards) for r in res.datasets)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(
+    ("episodes", "message"),
+    [
+        # One episode, second in its task (tasks of 4): the task names it and the episode before.
+        ((5,), r"dataset 'arm_a', episode arm_a #5, field 'state': proprio has 5 dims, episode arm_a #4 .* 4"),
+        # A whole task of the other width: the driver's merge names the task that differs.
+        ((4, 5, 6, 7), r"dataset 'arm_a': proprio has 5 dims in task \S+ and 4 in the tasks before it"),
+    ],
+)
+def test_proprio_of_another_width_fails_naming_where(tmp_path: Path, episodes: tuple[int, ...], message: str) -> None:
+    fake_soup(tmp_path, bad=dict.fromkeys(episodes, "proprio_width"))
+    with pytest.raises(BuildError, match=message):
+        build(tmp_path, "soup")
+    assert not (tmp_path / "soup" / "soup.json").exists()
