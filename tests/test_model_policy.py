@@ -154,9 +154,10 @@ def test_action_dim_mask_must_match_action_space(policy):
     with pytest.raises(ValueError, match="action_dim_mask"):
         policy.sample(batch)
     batch = make_batch([0, 0])
-    batch["action_space"] = torch.tensor([0, 5])
-    with pytest.raises(ValueError, match="action_space"):
-        policy.sample(batch)
+    for bad in ([0, 5], [-1, 0]):
+        batch["action_space"] = torch.tensor(bad)
+        with pytest.raises(ValueError, match=r"action_space'\] holds indices outside"):
+            policy.sample(batch)
 
 
 def test_proprio_embedding_conditions_only_samples_with_proprio():

@@ -129,7 +129,10 @@ class ActionHeads(nn.Module):
     def check_spaces(self, space_B: torch.Tensor) -> None:
         if space_B.dtype not in (torch.int64, torch.int32) or space_B.ndim != 1:
             raise ValueError(f"batch['action_space'] must be int64 [B], got {space_B.dtype} {tuple(space_B.shape)}")
-        if space_B.numel() and (int(space_B.min()) < 0 or int(space_B.max()) >= len(self.spaces)):
+        if not space_B.numel():
+            return
+        lo, hi = torch.stack(torch.aminmax(space_B)).tolist()  # one device->host sync, not two
+        if lo < 0 or hi >= len(self.spaces):
             raise ValueError(
                 f"batch['action_space'] holds indices outside [0, {len(self.spaces)}): the model knows "
                 f"{[s.name for s in self.spaces]}"
