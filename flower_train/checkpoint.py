@@ -8,29 +8,37 @@ Layout of RUN/checkpoints/step-<k:08d>/ (k = optimiser steps done):
     rng_rank<r>.json             our own pickle-free copy of python/numpy/torch RNG states per rank
     loader_rank<r>.json          FlowerLoader.state_dict() of rank r (resumes after its last batch)
     ema.safetensors              EMA weights, only when EMA is on
-    meta.json                    step, world size, config digest, file list; written last
+    meta.json                    step, world size, file list, size + sha256 of every file; written last
 
-All ranks write into RUN/checkpoints/.tmp-step-<k>; once every rank is done the main process writes
-meta.json and renames the folder into place, so a folder without the `.tmp-` prefix is complete.
-Only then are checkpoints beyond the last K deleted. `latest_checkpoint` skips anything that fails
-validation (a half-written temp folder, a folder whose meta.json or files are missing).
+All ranks write into RUN/checkpoints/.tmp-step-<k>; once every rank is done the main process hashes
+every file, writes meta.json and renames the folder into place, so a folder without the `.tmp-`
+prefix is complete. Only then are checkpoints beyond the last K deleted.
+
+Before anything is loaded, `verify_checkpoint` checks each file's size and sha256 against meta.json
+and raises `CheckpointError` naming the file; `--resume auto` takes the newest checkpoint that
+verifies and reports the ones it skipped. Checkpoints written before checksums were recorded load
+with a warning that they cannot be verified. Hashing streams each file in 8 MiB chunks, a few files
+at a time in threads (hashlib releases the GIL): about 1 GB/s per file, seconds for the 947M model.
 
 Trust: optimizer.bin and random_states_*.pkl are read by accelerate with torch.load. Load
-training-state checkpoints only from places you trust. Exported models (RUN/final) are
-safetensors + JSON and carry no such risk.
+training-state checkpoints only from places you trust: the checksums catch damage, not tampering.
+Exported models (RUN/final) are safetensors + JSON and carry no such risk.
 
 accelerate is never imported here: functions take the `Accelerator` as an argument.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import pickle
 import random
 import re
 import shutil
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +48,25 @@ import torch
 CHECKPOINTS = "checkpoints"
 META = "meta.json"
 _NAME = re.compile(r"^step-(\d{8})$")
+_CHUNK = 8 << 20  # bytes read per hash update
+_HASH_THREADS = 4
+
+Log = Callable[[str], None]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be resumed from; the message names the folder and the bad file."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        super().__init__(f"checkpoint {path}: {problem}")
+        self.path = Path(path)
+        self.problem = problem
+
+
+def _warn(message: str) -> None:
+    import warnings
+
+    warnings.warn(message, stacklevel=3)
 
 
 def checkpoint_name(step: int) -> str:
@@ -97,56 +124,151 @@ def restore_rng(state: Mapping[str, Any]) -> None:
         torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
 
 
-# --- finding checkpoints -------------------------------------------------------------------------
+# --- checksums ---------------------------------------------------------------------------------
 
 
-def read_meta(path: str | Path) -> dict[str, Any] | None:
-    """meta.json of a complete checkpoint folder, or None if it is not one (missing/corrupt/incomplete)."""
-    path = Path(path)
+def file_checksum(path: str | Path) -> dict[str, Any]:
+    """{"size", "sha256"} of a file, read in chunks (never held in memory whole)."""
+    h = hashlib.sha256()
+    size = 0
+    view = memoryview(bytearray(_CHUNK))
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(view):
+            h.update(view[:n])
+            size += n
+    return {"size": size, "sha256": h.hexdigest()}
+
+
+def _checksums(folder: Path, names: Iterable[str]) -> dict[str, dict[str, Any]]:
+    names = sorted(names)
+    if not names:
+        return {}
+    with ThreadPoolExecutor(max_workers=min(_HASH_THREADS, len(names), os.cpu_count() or 1)) as pool:
+        return dict(zip(names, pool.map(lambda n: file_checksum(folder / n), names), strict=True))
+
+
+# --- finding and verifying checkpoints -----------------------------------------------------------
+
+
+def _structure(path: Path) -> dict[str, Any]:
+    """meta.json of a checkpoint folder after the cheap checks (name, meta, files present, sizes)."""
     if not _NAME.match(path.name):
-        return None
+        raise CheckpointError(path, "not a checkpoint folder (expected a folder named step-<8 digits>)")
     try:
-        meta = json.loads((path / META).read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    if not isinstance(meta, dict) or not meta.get("complete") or meta.get("step") != int(path.name[5:]):
-        return None
-    if any(not (path / f).is_file() for f in meta.get("files", [])):
-        return None
+        text = (path / META).read_text()
+    except FileNotFoundError:
+        raise CheckpointError(
+            path, f"not a complete checkpoint folder: no {META} (a save that did not finish?)"
+        ) from None
+    except OSError as e:
+        raise CheckpointError(path, f"{META}: cannot be read ({e})") from None
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CheckpointError(path, f"{META}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict) or not meta.get("complete"):
+        raise CheckpointError(path, f"not a complete checkpoint folder: {META} is not marked complete")
+    if meta.get("step") != int(path.name[5:]):
+        raise CheckpointError(path, f"{META}: step {meta.get('step')!r} does not match the folder name")
+    files, checksums = meta.get("files", []), meta.get("checksums") or {}
+    well_formed = isinstance(files, list) and isinstance(checksums, dict)
+    if not well_formed or not all(
+        isinstance(c, dict) and isinstance(c.get("size"), int) and isinstance(c.get("sha256"), str)
+        for c in checksums.values()
+    ):
+        raise CheckpointError(path, f"{META}: malformed 'files' or 'checksums'")
+    for name in sorted(set(files) | set(checksums)):
+        f = path / name
+        if not f.is_file():
+            raise CheckpointError(path, f"{name}: missing (listed in {META})")
+        if name in checksums and f.stat().st_size != checksums[name]["size"]:
+            raise CheckpointError(
+                path, f"{name}: size {f.stat().st_size}, recorded {checksums[name]['size']} (truncated or rewritten)"
+            )
     return meta
 
 
-def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
-    """Complete checkpoints of a run, oldest first."""
+def verify_checkpoint(path: str | Path, *, log: Log | None = None) -> dict[str, Any]:
+    """meta.json of a checkpoint whose every file has its recorded size and sha256; else `CheckpointError`.
+
+    A checkpoint written before checksums were recorded passes the structural checks only, and `log`
+    (default: a warning) is told that it cannot be verified.
+    """
+    path = Path(path)
+    meta = _structure(path)
+    recorded = meta.get("checksums")
+    if not recorded:
+        (log or _warn)(
+            f"checkpoint {path}: no checksums recorded (written by an older version); its files cannot be verified"
+        )
+        return meta
+    try:
+        found = _checksums(path, recorded)
+    except OSError as e:  # removed or unreadable since the structural checks
+        raise CheckpointError(path, f"{Path(e.filename or '?').name}: cannot be read ({e.strerror})") from None
+    for name in sorted(recorded):
+        want, got = recorded[name], found[name]
+        if got["size"] != want["size"]:  # changed since the size check
+            raise CheckpointError(path, f"{name}: size {got['size']}, recorded {want['size']} (truncated or rewritten)")
+        if got["sha256"] != want["sha256"]:
+            raise CheckpointError(path, f"{name}: sha256 mismatch (recorded {want['sha256']}, found {got['sha256']})")
+    return meta
+
+
+def read_meta(path: str | Path) -> dict[str, Any] | None:
+    """meta.json of a complete checkpoint folder, or None if it is not one (cheap checks: no hashing)."""
+    try:
+        return _structure(Path(path))
+    except CheckpointError:
+        return None
+
+
+def _candidates(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """Folders named step-<k> of a run, oldest first (`.tmp-` folders of unfinished saves excluded)."""
     root = Path(run_dir) / CHECKPOINTS
     if not root.is_dir():
         return []
-    found = []
-    for p in root.iterdir():
-        meta = read_meta(p)
-        if meta is not None:
-            found.append((int(meta["step"]), p))
-    return sorted(found)
+    return sorted((int(m.group(1)), p) for p in root.iterdir() if (m := _NAME.match(p.name)) and p.is_dir())
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The newest complete checkpoint of a run, or None."""
-    found = list_checkpoints(run_dir)
-    return found[-1][1] if found else None
+def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """Complete checkpoints of a run, oldest first (structural checks and sizes; no hashing)."""
+    return [(step, p) for step, p in _candidates(run_dir) if read_meta(p) is not None]
 
 
-def resolve_resume(resume: str | None, run_dir: str | Path) -> Path | None:
-    """`--resume` value -> checkpoint folder: None/'' = fresh, 'auto' = latest valid (or fresh), else a path."""
+def latest_checkpoint(run_dir: str | Path, *, log: Log | None = None) -> Path | None:
+    """The newest checkpoint of a run that verifies; `log` hears about each one skipped and why.
+
+    None when the run has no checkpoint folder at all; `CheckpointError` when it has some and none verifies
+    (a fresh start would silently throw the run away).
+    """
+    say = log or _warn
+    found = _candidates(run_dir)
+    for _, path in reversed(found):
+        try:
+            verify_checkpoint(path, log=say)
+        except CheckpointError as e:
+            say(f"--resume auto: skipped {e}")
+            continue
+        return path
+    if found:
+        raise CheckpointError(
+            Path(run_dir) / CHECKPOINTS,
+            f"--resume auto found no checkpoint that verifies ({len(found)} skipped, reasons above); "
+            f"restore or remove the bad folders, or start a new --output",
+        )
+    return None
+
+
+def resolve_resume(resume: str | None, run_dir: str | Path, *, log: Log | None = None) -> Path | None:
+    """`--resume` value -> verified checkpoint folder: None/'' = fresh, 'auto' = newest that verifies
+    (fresh if the run has none), else that path (`CheckpointError` naming the bad file if it does not verify)."""
     if not resume:
         return None
     if resume == "auto":
-        return latest_checkpoint(run_dir)
+        return latest_checkpoint(run_dir, log=log)
     path = Path(resume)
-    if read_meta(path) is None:
-        raise ValueError(
-            f"--resume {resume}: not a complete checkpoint folder (expected step-<8 digits>/ with a meta.json "
-            f"marked complete and all its files)"
-        )
+    verify_checkpoint(path, log=log)
     return path
 
 
@@ -188,7 +310,9 @@ def save_checkpoint(
         missing = expected - set(files)
         if missing:
             raise RuntimeError(f"checkpoint {tmp}: ranks did not write {sorted(missing)} (not a shared filesystem?)")
-        meta = {"step": step, "world_size": world, "files": files, "time": time.time(), "complete": True}
+        # Hashed here, after every rank is done, and recorded in meta.json, which is written last.
+        meta = {"step": step, "world_size": world, "files": files, "checksums": _checksums(tmp, files)}
+        meta |= {"time": time.time(), "complete": True}
         meta.update(extra or {})
         write_json_atomic(tmp / META, meta)
         if final.exists():  # the same step saved again (a resumed run ending where it started)
@@ -214,26 +338,41 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def load_checkpoint(accelerator: Any, path: str | Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+def load_checkpoint(
+    accelerator: Any, path: str | Path, *, verify: bool = True, log: Log | None = None
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
     """Load weights and optimiser states into the prepared objects; returns (meta, loader_state, rng_state).
 
-    The RNG state is returned, not applied: the caller restores it after creating the loader's
-    iterator, so that whatever that consumes does not shift the random stream of the next step.
+    Every file is verified first (`verify_checkpoint`) unless the caller just did (`verify=False`:
+    the structural checks still run). The RNG state is returned, not applied: the caller restores it
+    after creating the loader's iterator, so that whatever that consumes does not shift the random
+    stream of the next step.
     """
+    from safetensors import SafetensorError
+
     path = Path(path)
-    meta = read_meta(path)
-    if meta is None:
-        raise ValueError(f"{path}: not a complete checkpoint")
+    meta = verify_checkpoint(path, log=log) if verify else _structure(path)
     world, rank = accelerator.num_processes, accelerator.process_index
     if meta["world_size"] != world:
         raise ValueError(
             f"{path}: written by {meta['world_size']} processes, resuming with {world}; the loader state is per "
             f"rank, so resume with --num_processes {meta['world_size']} (or start a new run from {path}/model.safetensors)"
         )
-    accelerator.load_state(str(path))
-    loader_state = json.loads((path / f"loader_rank{rank}.json").read_text())
-    rng_state = json.loads((path / f"rng_rank{rank}.json").read_text())
-    return meta, loader_state, rng_state
+    try:
+        accelerator.load_state(str(path))
+    except SafetensorError as e:  # only reachable for files without checksums (or changed since verified)
+        raise CheckpointError(path, f"model.safetensors: cannot be read ({e})") from None
+    except (pickle.UnpicklingError, EOFError) as e:
+        raise CheckpointError(
+            path, f"a torch.save file (optimizer*.bin, random_states_*.pkl) cannot be read ({e})"
+        ) from None
+    states = []
+    for name in (f"loader_rank{rank}.json", f"rng_rank{rank}.json"):
+        try:
+            states.append(json.loads((path / name).read_text()))
+        except (OSError, json.JSONDecodeError) as e:
+            raise CheckpointError(path, f"{name}: cannot be read ({e})") from None
+    return meta, states[0], states[1]
 
 
 def load_ema(path: str | Path) -> dict[str, torch.Tensor] | None:
@@ -241,6 +380,10 @@ def load_ema(path: str | Path) -> dict[str, torch.Tensor] | None:
     f = Path(path) / "ema.safetensors"
     if not f.is_file():
         return None
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    return load_file(str(f))
+    try:
+        return load_file(str(f))
+    except SafetensorError as e:
+        raise CheckpointError(path, f"ema.safetensors: cannot be read ({e})") from None

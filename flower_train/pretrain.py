@@ -3,7 +3,7 @@
     python -m flower_train.pretrain --preset debug --soup data/demo/soup/soup.json --output runs/demo --max-steps 300
     accelerate launch -m flower_train.pretrain --preset flower --soup SOUP.json --output RUN [--set key=value ...]
     accelerate launch --multi_gpu --num_processes 2 -m flower_train.pretrain ...   # also on CPU (gloo)
-    ... --resume auto        # continue from RUN's newest complete checkpoint (fresh start if none)
+    ... --resume auto        # continue from RUN's newest checkpoint that verifies (fresh start if none)
 
 Writes RUN/config.json (the resolved config), RUN/metrics.jsonl (flower_train/metrics.py),
 RUN/tensorboard/, RUN/checkpoints/step-<k>/ (flower_train/checkpoint.py), RUN/final/ (the model's
@@ -33,6 +33,7 @@ from typing import Any
 import torch
 
 from flower_train.checkpoint import (
+    CheckpointError,
     list_checkpoints,
     load_checkpoint,
     load_ema,
@@ -56,7 +57,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--output", required=True, help="run folder RUN")
     p.add_argument("--max-steps", type=int, help="shortcut for --set run.max_steps=N")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
-    p.add_argument("--resume", help="'auto' (newest complete checkpoint in RUN, or start fresh) or a checkpoint folder")
+    p.add_argument(
+        "--resume", help="'auto' (newest checkpoint in RUN that verifies, or start fresh) or a checkpoint folder"
+    )
     return p.parse_args(argv)
 
 
@@ -185,6 +188,38 @@ def _check_resume_config(run_dir: Path, cfg_dict: dict[str, Any], max_steps_depe
         )
 
 
+def _say(message: str) -> None:
+    print(f"pretrain: {message}", file=sys.stderr, flush=True)
+
+
+def _resolve_resume(acc: Any, resume: str | None, run_dir: Path) -> Path | None:
+    """The main process picks and verifies the checkpoint (hashing its files once) and tells the others,
+    so that every rank resumes from the same folder or every rank stops with the same error."""
+    from accelerate.utils import broadcast_object_list
+
+    answer: list[Any] = [None]
+    failure: BaseException | None = None
+    if acc.is_main_process:
+        try:
+            path = resolve_resume(resume, run_dir, log=_say)
+            answer = [("ok", None if path is None else str(path))]
+            if path is not None:
+                _say(f"resuming from {path}")
+        except CheckpointError as e:
+            answer = [("bad", (str(e.path), e.problem))]
+        except Exception as e:  # e.g. an unreadable folder: the other ranks must not wait forever
+            failure, answer = e, [("failed", f"{type(e).__name__}: {e}")]
+    broadcast_object_list(answer)
+    kind, value = answer[0]
+    if failure is not None:
+        raise failure
+    if kind == "bad":
+        raise CheckpointError(*value)
+    if kind == "failed":
+        raise RuntimeError(f"the main process failed to resolve --resume {resume}: {value}")
+    return None if value is None else Path(value)
+
+
 # --- training ----------------------------------------------------------------------------------
 
 
@@ -212,7 +247,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, chunk_length=soup.chunk_length))
     cfg_dict = to_dict(cfg)
 
-    ckpt = resolve_resume(resume, run_dir)
+    ckpt = _resolve_resume(acc, resume, run_dir)
     if resume is None and ((run_dir / "metrics.jsonl").exists() or list_checkpoints(run_dir)):
         raise ConfigError(f"{run_dir} already holds a run; continue it with --resume auto or pick a new --output")
     if ckpt is not None:
@@ -259,7 +294,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
     step, rng_state = 0, None
     if ckpt is not None:
         try:
-            meta, loader_state, rng_state = load_checkpoint(acc, ckpt)
+            meta, loader_state, rng_state = load_checkpoint(acc, ckpt, verify=False)  # verified above
         except RuntimeError as e:
             if "Error(s) in loading state_dict" not in str(e):
                 raise
@@ -428,6 +463,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pretrain: {e}", file=sys.stderr)
         return 2
     except SoupFormatError as e:  # a soup that is missing, unreachable or malformed: the user's to fix
+        print(f"pretrain: error: {e}", file=sys.stderr)
+        return 2
+    except CheckpointError as e:  # --resume to a checkpoint that does not verify, or auto with none that does
         print(f"pretrain: error: {e}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:

@@ -1,9 +1,11 @@
-"""Checkpoints: atomic folders, keep-last-K, `--resume auto` skips incomplete ones, exact state round trip."""
+"""Checkpoints: atomic folders, keep-last-K, checksums, `--resume auto` skips bad ones, exact state round trip."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import random
+import re
 import shutil
 
 import numpy as np
@@ -12,6 +14,7 @@ import torch
 from pretrain_helpers import small_soup
 
 from flower_train.checkpoint import (
+    CheckpointError,
     capture_rng,
     checkpoint_name,
     latest_checkpoint,
@@ -60,6 +63,13 @@ def test_save_keeps_last_k_and_leaves_no_temp(tmp_path, trained) -> None:
     assert {"model.safetensors", "optimizer.bin", "optimizer_1.bin", "loader_rank0.json", "rng_rank0.json"} <= set(
         meta["files"]
     )
+    # Every file of the folder but meta.json itself has its size and sha256 recorded.
+    folder = tmp_path / "checkpoints" / checkpoint_name(4)
+    on_disk = {p.name for p in folder.iterdir()} - {"meta.json"}
+    assert set(meta["checksums"]) == set(meta["files"]) == on_disk
+    for name, rec in meta["checksums"].items():
+        data = (folder / name).read_bytes()
+        assert rec == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}, name
 
 
 def test_resume_auto_skips_incomplete_checkpoints(tmp_path, trained) -> None:
@@ -149,3 +159,106 @@ def test_resume_with_other_action_spaces_is_a_clear_error(tmp_path, capsys) -> N
     assert main(["--soup", str(other.path), *base, "--max-steps", "2", "--resume", "auto"]) == 2
     err = capsys.readouterr().err
     assert "its weights do not fit the model built from" in err and "['joint_pos']" in err
+
+
+# --- corrupt checkpoints ---------------------------------------------------------------------------
+
+
+def _flip_last_byte(path) -> None:
+    """One bit pattern changed in the tensor data at the end: the file still parses, a weight differs."""
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _truncate(path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+CORRUPTIONS = {
+    "flip": (_flip_last_byte, r"model\.safetensors: sha256 mismatch \(recorded [0-9a-f]{64}, found [0-9a-f]{64}\)"),
+    "truncate": (_truncate, r"model\.safetensors: size \d+, recorded \d+"),
+    "delete": (lambda p: p.unlink(), r"model\.safetensors: missing"),
+}
+
+
+@pytest.mark.parametrize("kind", list(CORRUPTIONS))
+def test_corrupt_weights_are_skipped_by_auto_and_refused_explicitly(tmp_path, trained, kind: str) -> None:
+    acc, model, *_ = trained
+    for step in (1, 2):
+        save_checkpoint(acc, tmp_path, step=step, loader_state={"batches": step}, keep_last=5)
+    good, bad = (tmp_path / "checkpoints" / checkpoint_name(s) for s in (1, 2))
+    corrupt, message = CORRUPTIONS[kind]
+    corrupt(bad / "model.safetensors")
+
+    logged: list[str] = []
+    assert resolve_resume("auto", tmp_path, log=logged.append) == good
+    assert any(f"skipped checkpoint {bad}: " in m and re.search(message, m) for m in logged), logged
+    with pytest.raises(CheckpointError, match=rf"^checkpoint {re.escape(str(bad))}: {message}"):
+        resolve_resume(str(bad), tmp_path)
+    # Refused before anything is loaded: the live weights stay as they were (no SafetensorError either).
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    moved = {k: v.clone() for k, v in model.state_dict().items()}
+    with pytest.raises(CheckpointError, match=message):
+        load_checkpoint(acc, bad)
+    assert all(torch.equal(v, moved[k]) for k, v in model.state_dict().items())
+    load_checkpoint(acc, good)
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+
+
+def test_auto_refuses_when_no_checkpoint_verifies(tmp_path, trained) -> None:
+    acc, *_ = trained
+    path = save_checkpoint(acc, tmp_path, step=3, loader_state={}, keep_last=5)
+    _flip_last_byte(path / "optimizer_1.bin")
+    logged: list[str] = []
+    with pytest.raises(CheckpointError, match=r"--resume auto found no checkpoint that verifies \(1 skipped"):
+        resolve_resume("auto", tmp_path, log=logged.append)
+    assert any("optimizer_1.bin: sha256 mismatch" in m for m in logged), logged
+
+
+def test_checkpoint_without_checksums_resumes_with_a_warning(tmp_path, trained) -> None:
+    acc, *_ = trained
+    path = save_checkpoint(acc, tmp_path, step=5, loader_state={"batches": 5}, keep_last=5)
+    meta_file = path / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    del meta["checksums"]  # as written before checksums were recorded
+    meta_file.write_text(json.dumps(meta))
+    logged: list[str] = []
+    assert resolve_resume("auto", tmp_path, log=logged.append) == path
+    assert any("no checksums recorded" in m and "cannot be verified" in m for m in logged), logged
+    assert load_checkpoint(acc, path, log=logged.append)[1] == {"batches": 5}
+    # Unverifiable and damaged: the read error still names the checkpoint, not a bare SafetensorError.
+    _truncate(path / "model.safetensors")
+    with pytest.raises(
+        CheckpointError, match=rf"checkpoint {re.escape(str(path))}: model\.safetensors: cannot be read"
+    ):
+        load_checkpoint(acc, path, log=logged.append)
+
+
+@pytest.mark.parametrize("kind", ["flip", "truncate"])
+def test_cli_resume_auto_falls_back_and_explicit_resume_exits_2(tmp_path, capsys, kind: str) -> None:
+    from flower_train.pretrain import main
+
+    run_dir = tmp_path / "run"
+    sets = ["--set", "run.tensorboard=false", "--set", "run.plot=false", "--set", "run.batch_size=2"]
+    args = ["--preset", "debug", "--soup", str(small_soup(tmp_path / "soup")), "--output", str(run_dir)]
+    args += ["--max-steps", "2", "--set", "run.save_every=1", "--set", "run.log_every=1", *sets]
+    assert main(args) == 0
+    want = {r["step"]: r["loss"] for r in map(json.loads, (run_dir / "metrics.jsonl").read_text().splitlines())}
+    bad = run_dir / "checkpoints" / checkpoint_name(2)
+    CORRUPTIONS[kind][0](bad / "model.safetensors")
+    capsys.readouterr()
+
+    assert main([*args, "--resume", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"checkpoint {bad}: model.safetensors: " in err and "Traceback" not in err, err
+
+    assert main([*args, "--resume", "auto"]) == 0
+    err = capsys.readouterr().err
+    assert f"skipped checkpoint {bad}: model.safetensors: " in err, err
+    assert f"resuming from {run_dir / 'checkpoints' / checkpoint_name(1)}" in err, err
+    got = {r["step"]: r["loss"] for r in map(json.loads, (run_dir / "metrics.jsonl").read_text().splitlines())}
+    assert got == want  # step 2 redone from step 1's state gives the same loss, bit for bit
