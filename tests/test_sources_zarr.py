@@ -171,3 +171,88 @@ def test_keys_read_only_those_fields(store: Path, copy: Path) -> None:
     assert isinstance(_read(copy, errors="skip", keys={"action"})[0], RawEpisode)
     with pytest.raises(ValueError, match=r"'kitchen'.*\['nope'\]"):
         _read(store, keys={"nope"})
+
+
+def _write_chunked(path: Path, truth: list[synth.TwinEpisode], zarr_format: int) -> Path:
+    """The kitchen twin's values as a store with several chunks per array: 32 rows for data/action
+    (the twin writes one 1024-row chunk), 16 rows for images, 2 entries for the meta arrays."""
+    g = zarr.open_group(str(path), mode="w", zarr_format=zarr_format)  # type: ignore[arg-type]
+    for key in truth[0].steps:
+        arr = np.concatenate([ep.steps[key] for ep in truth])
+        rows = 16 if arr.ndim == 4 else 32
+        g.create_array(f"data/{key}", shape=arr.shape, dtype=arr.dtype, chunks=(rows, *arr.shape[1:]))[:] = arr
+    ends = np.cumsum([ep.length for ep in truth]).astype(np.int64)
+    g.create_array("meta/episode_ends", shape=ends.shape, dtype=np.int64, chunks=(2,))[:] = ends
+    lang = np.array([ep.metadata["language"] for ep in truth], dtype=str)
+    g.create_array("meta/language", shape=lang.shape, dtype=str, chunks=(2,))[:] = lang
+    return path
+
+
+def _chunk_file(path: Path, array: str, coords: tuple[int, ...]) -> tuple[Path, str]:
+    """The file of chunk ``coords`` of ``array`` in a local store, and its key as the store names it."""
+    key = zarr.open_group(str(path), mode="r")[array].metadata.encode_chunk_key(coords)  # type: ignore[union-attr]
+    return path / array / key, key
+
+
+def _touches(path: Path, rows: tuple[int, int]) -> set[int]:
+    """Episodes of the store whose step range overlaps ``rows``."""
+    ends = _ends(path)
+    starts = np.concatenate([[0], ends[:-1]])
+    return {i for i, (s, e) in enumerate(zip(starts, ends, strict=True)) if s < rows[1] and rows[0] < e}
+
+
+@pytest.mark.parametrize("zarr_format", [3, 2])
+def test_missing_chunk_skips_only_the_episodes_in_it(tmp_path: Path, zarr_format: int) -> None:
+    """A deleted chunk file reads as zarr's fill value (zeros, black frames): the episodes whose rows
+    fall in it are corrupt_record skips naming the array and the chunk, the others read as from the
+    intact store."""
+    truth = synth.generate(synth.KITCHEN, EPISODES, seed=4)
+    intact = _write_chunked(tmp_path / "intact.zarr", truth, zarr_format)
+    damaged = _write_chunked(tmp_path / "damaged.zarr", truth, zarr_format)
+    action_file, action_key = _chunk_file(damaged, "data/action", (1, 0))
+    image_file, image_key = _chunk_file(damaged, "data/image_side", (8, 0, 0, 0))
+    action_file.unlink()
+    image_file.unlink()
+    hit_action, hit_image = _touches(damaged, (32, 64)), _touches(damaged, (128, 144))
+    assert hit_action and hit_image and hit_action.isdisjoint(hit_image)
+    assert len(hit_action | hit_image) < EPISODES
+
+    full = _read(intact)
+    out = _read(damaged, errors="skip")
+    assert len(out) == EPISODES
+    for i, (got, want) in enumerate(zip(out, full, strict=True)):
+        if i in hit_action | hit_image:
+            array, key = ("data/action", action_key) if i in hit_action else ("data/image_side", image_key)
+            assert isinstance(got, Skip) and got.reason == "corrupt_record", (i, got)
+            assert got.field == array.removeprefix("data/")
+            assert array in got.detail and f"chunk {key}" in got.detail and "missing" in got.detail, got.detail
+            continue
+        assert isinstance(got, RawEpisode) and isinstance(want, RawEpisode), (i, got)
+        assert set(got.steps) == set(want.steps)
+        for k in want.steps:
+            np.testing.assert_array_equal(got.steps[k], want.steps[k], err_msg=f"episode {i} {k}")
+    first = min(hit_action)
+    with pytest.raises(EpisodeError, match=rf"episode episode {first}, field 'action': corrupt_record"):
+        _read(damaged)
+    # Only the arrays a read uses are checked: without images the image chunk costs nothing.
+    no_images = _read(damaged, errors="skip", images=False)
+    assert {i for i, e in enumerate(no_images) if isinstance(e, Skip)} == hit_action
+
+
+def test_missing_chunk_fill_option_and_meta_arrays(tmp_path: Path) -> None:
+    """``missing_chunks: fill`` (a store written with zarr 3's write_empty_chunks=False, where an
+    all-fill chunk is never stored) reads the fill value; a missing chunk of meta/ is a store-level
+    error when the source is opened."""
+    truth = synth.generate(synth.KITCHEN, EPISODES, seed=4)
+    path = _write_chunked(tmp_path / "k.zarr", truth, 3)
+    _chunk_file(path, "data/action", (1, 0))[0].unlink()
+    src = open_source("kitchen", "zarr", str(path), options={"missing_chunks": "fill"})
+    out = [e for p in src.plan(10) for e in src.read(p, errors="skip")]
+    assert all(isinstance(e, RawEpisode) for e in out)
+    np.testing.assert_array_equal(np.concatenate([e.steps["action"] for e in out])[32:64], 0)  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match=r"'kitchen'.*option 'missing_chunks' must be one of"):
+        open_source("kitchen", "zarr", str(path), options={"missing_chunks": "zero"})
+    _chunk_file(path, "meta/language", (1,))[0].unlink()
+    with pytest.raises(ValueError, match=r"'kitchen'.*meta/language.*chunk c/1 .*missing"):
+        ZarrSource("kitchen", str(path))
+    assert ZarrSource("kitchen", str(path), options={"missing_chunks": "fill"}).num_episodes() == EPISODES

@@ -16,10 +16,20 @@ Metadata: ``language`` (str), ``episode`` (index in the store).
 Arrays whose name starts with ``image`` (or that are 4-D) are images: uint8 with 3 channels is
 required. Other arrays must be numeric. A zero-length episode, NaN/inf values, an array too short
 for an episode's range and an unreadable chunk are per-episode problems (see ``_common``).
+
+A chunk file missing from the store is read by zarr as the array's fill value (zeros, black
+frames), so each read checks that the chunks of its rows exist in the arrays it reads, and an
+episode whose rows fall in a missing chunk is a ``corrupt_record`` naming the array and chunk; a
+missing chunk of ``meta/`` is an error when the store is opened. zarr 3 by default does not store a chunk that is all fill value
+(``write_empty_chunks=False``): for a store written that way, option ``missing_chunks: fill``
+reads missing chunks as the fill value, as zarr does.
 """
 
 from __future__ import annotations
 
+import asyncio
+import itertools
+import math
 from collections.abc import Collection, Iterator, Mapping
 from typing import Any
 
@@ -36,10 +46,50 @@ from flower_data.sources._common import (
 )
 
 LANGUAGE_KEY = "language_instruction"
+#: Values of option ``missing_chunks``: a missing chunk makes its episodes corrupt, or reads as fill.
+MISSING_CHUNKS = ("corrupt", "fill")
 
 
 def _is_image(name: str, arr: Any) -> bool:
     return name.startswith("image") or len(arr.shape) == 4
+
+
+def _stored_objects(arr: Any, start: int, stop: int | None) -> list[tuple[int, int, str]]:
+    """``(first row, stop row, key)`` of each stored object (chunk, or shard when sharded) of the
+    zarr array ``arr`` that holds any of rows ``[start, stop)`` (None: to the end)."""
+    if arr.ndim == 0:
+        return []  # no rows; reading an episode's rows of it fails as an unreadable chunk
+    stored = arr.shards or arr.chunks
+    rows, n = stored[0], arr.shape[0]
+    stop = n if stop is None else min(stop, n)
+    rest = [range(math.ceil(d / c)) for d, c in zip(arr.shape[1:], stored[1:], strict=True)]
+    return [
+        (i * rows, min((i + 1) * rows, n), arr.metadata.encode_chunk_key((i, *c)))
+        for i in range(start // rows, math.ceil(stop / rows))
+        for c in itertools.product(*rest)
+    ]
+
+
+def missing_chunks(
+    arrays: Mapping[str, Any], start: int = 0, stop: int | None = None
+) -> dict[str, list[tuple[int, int, str]]]:
+    """Per zarr array, ``(first row, stop row, chunk key)`` of each stored object holding any of rows
+    ``[start, stop)`` that the store does not hold (zarr would read it as the fill value).
+
+    One concurrent existence check per object of those rows, all arrays together (about 40 us an
+    object on a local disk, a fraction of reading it); listing every key of an array instead would
+    cost each worker a walk of the whole store, however little of it the worker reads."""
+    from zarr.core.sync import sync  # the store API is async; zarr's own bridge runs it
+
+    objects = {name: _stored_objects(arr, start, stop) for name, arr in arrays.items()}
+    paths = [(f"{arr.path}/" if arr.path else "") + key for name, arr in arrays.items() for _, _, key in objects[name]]
+    stores = [arr.store for name, arr in arrays.items() for _ in objects[name]]
+
+    async def exist() -> list[bool]:
+        return list(await asyncio.gather(*(st.exists(k) for st, k in zip(stores, paths, strict=True))))
+
+    present = iter(sync(exist()) if paths else [])
+    return {name: [o for o in objects[name] if not next(present)] for name in arrays}
 
 
 class ZarrSource:
@@ -50,7 +100,15 @@ class ZarrSource:
     def __init__(self, dataset: str, path: str, split: str = "train", options: Mapping[str, Any] | None = None) -> None:
         import zarr
 
-        check_options(dataset, self.format, options or {}, {})
+        options = options or {}
+        check_options(dataset, self.format, options, {"missing_chunks": str})
+        fill = options.get("missing_chunks", "corrupt")
+        if fill not in MISSING_CHUNKS:
+            raise ValueError(
+                f"dataset {dataset!r}: zarr source option 'missing_chunks' must be one of {list(MISSING_CHUNKS)}, "
+                f"got {fill!r}"
+            )
+        self._check_chunks = fill == "corrupt"
         if split != "train":
             raise ValueError(f"dataset {dataset!r}: a zarr store has one split, 'train'; got split {split!r}")
         self.dataset, self.path, self.split = dataset, str(path), split
@@ -67,6 +125,17 @@ class ZarrSource:
         self._arrays: dict[str, Any] = dict(data.arrays())
         if not self._arrays:
             raise ValueError(f"dataset {dataset!r}: {path} has no arrays under data/")
+        if self._check_chunks:
+            metas = {n: meta[n] for n in ("episode_ends", "language") if n in meta and isinstance(meta[n], zarr.Array)}
+            for name, gone in missing_chunks(metas).items():
+                if gone:
+                    first, stop, key = gone[0]
+                    raise ValueError(
+                        f"dataset {dataset!r}: {path} meta/{name} chunk {key} (entries {first}:{stop}) is "
+                        f"missing from the store ({len(gone)} missing chunk(s)); zarr would read it as the "
+                        f"fill value. If the store was written with write_empty_chunks=False, set source "
+                        f"option missing_chunks: fill"
+                    )
         ends = np.asarray(ends_arr[:])
         if ends.ndim != 1 or ends.dtype.kind not in "iu" or (ends < 0).any() or (np.diff(ends) < 0).any():
             raise ValueError(
@@ -125,6 +194,8 @@ class ZarrSource:
             if k != LANGUAGE_KEY and (images or s.kind != "image") and (wanted is None or k in wanted)
         ]
         lo, hi = self._bounds(part.start)[0], self._bounds(part.stop - 1)[1]
+        # Chunks of the slice's rows that the store lacks, per array (zarr reads them as fill).
+        missing = missing_chunks({k: self._arrays[k] for k in arrays}, lo, hi) if self._check_chunks else {}
         blocks: dict[str, np.ndarray | None] = {}
         for key in arrays:
             try:
@@ -135,7 +206,7 @@ class ZarrSource:
         for i in range(part.start, part.stop):
             episode_id = f"episode {i}"
             try:
-                yield self._episode(i, episode_id, lo, arrays, blocks, specs, language)
+                yield self._episode(i, episode_id, lo, arrays, blocks, specs, missing, language)
             except EpisodeError as e:
                 if errors == "raise":
                     raise
@@ -149,11 +220,24 @@ class ZarrSource:
         keys: list[str],
         blocks: Mapping[str, np.ndarray | None],
         specs: Mapping[str, StepSpec],
+        missing: Mapping[str, list[tuple[int, int, str]]],
         language: bool = True,
     ) -> RawEpisode:
         s, e = self._bounds(i)
         steps: dict[str, Any] = {}
         for key in keys:
+            for first, stop, chunk in missing.get(key, ()):
+                if s < stop and first < e:
+                    raise EpisodeError(
+                        self.dataset,
+                        episode_id,
+                        key,
+                        "corrupt_record",
+                        f"data/{key} chunk {chunk} (rows {first}:{stop}) is missing from the store; this "
+                        f"episode's rows are {s}:{e}; zarr would read the fill value "
+                        f"{self._arrays[key].fill_value!r} there. If the store was written with "
+                        f"write_empty_chunks=False, set source option missing_chunks: fill",
+                    )
             block = blocks[key]
             if block is not None:
                 steps[key] = block[s - lo : e - lo]
