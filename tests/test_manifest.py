@@ -240,3 +240,196 @@ def test_check_command_on_the_twins_as_a_user_types_it(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=root, timeout=300)
     assert done.returncode == 1
     assert "dataset 'dobbe': field 'source.path': missing path" in done.stderr
+
+
+def _write_text(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "m.yaml"
+    p.write_text(text)
+    return p
+
+
+def _entry_yaml(weight: str = "1.0", name: str = "arm_a") -> str:
+    return (
+        f"  - name: {name}\n"
+        f"    weight: {weight}\n"
+        "    source: {format: zarr, path: /nonexistent/a.zarr}\n"
+        "    robot_type: Franka Panda\n"
+        "    action_space: joint_pos\n"
+        "    control_hz: 10\n"
+        "    images: {primary: image_top}\n"
+        "    language: language_instruction\n"
+    )
+
+
+def _bomb(levels: int) -> str:
+    """Billion laughs: each anchor is nine aliases of the one before; the weight is the last."""
+    lines = ["name: t", "description:", '  l0: &l0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    for i in range(1, levels):
+        lines.append(f"  l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]")
+    return "\n".join(lines) + "\ndatasets:\n" + _entry_yaml(weight=f"*l{levels - 1}")
+
+
+def test_billion_laughs_is_refused_quickly(tmp_path, capsys):
+    """A 1.2 KB document whose weight expands to 9**9 strings: refused at its first anchor, in
+    well under a second, without building or printing the value."""
+    import time
+
+    text = _bomb(9)
+    assert len(text) < 1500
+    path = _write_text(tmp_path, text)
+    t0 = time.perf_counter()
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, env={})
+    assert time.perf_counter() - t0 < 1.0
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: line 3:") and "anchors and aliases" in msg and len(msg) < 300, msg
+    assert main(["check", str(path), "--no-sources"]) == 1
+    assert "anchors and aliases" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("text", "line", "needle"),
+    [
+        (_bomb(5), 3, "anchors and aliases"),  # 9**5 values: today's code prints them all (4 MB)
+        (
+            "name: t\ndatasets:\n" + _entry_yaml().replace("control_hz: 10", "control_hz: &hz 10"),
+            8,
+            "anchors and aliases",
+        ),
+        ("name: &n t\ndatasets:\n" + _entry_yaml(), 1, "anchors and aliases"),
+        ("name: t\ndatasets:\n  - <<: {weight: 2.0}\n    " + _entry_yaml()[4:], 3, "merge keys"),
+    ],
+    ids=["bomb", "anchor", "top_anchor", "merge"],
+)
+def test_yaml_anchors_and_aliases_are_refused(tmp_path, text, line, needle):
+    path = _write_text(tmp_path, text)
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, env={})
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: line {line}:") and needle in msg and len(msg) < 300, msg
+
+
+def test_yaml_nesting_and_huge_integers_are_refused(tmp_path):
+    """Deep nesting and an integer of thousands of digits: a ManifestError, not a RecursionError or
+    the YAML constructor's bare ValueError."""
+    path = _write_text(tmp_path, "name: t\ndescription: " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ManifestError, match=r"m\.yaml: line 2: .*nested deeper than"):
+        load_manifest(path, env={})
+    path = _write_text(tmp_path, "name: t\nseed: " + "9" * 5000 + "\ndatasets:\n" + _entry_yaml())
+    with pytest.raises(ManifestError, match=r"m\.yaml: line 2: .*digits") as err:
+        load_manifest(path, env={})
+    assert len(str(err.value)) < 500
+
+
+@pytest.mark.parametrize(
+    ("text", "needles"),
+    [
+        ("name: t\nname: u\ndatasets:\n" + _entry_yaml(), ["line 2:", "duplicate key 'name'", "line 1"]),
+        (
+            "name: t\ndatasets:\n" + _entry_yaml().replace("    weight: 1.0\n", "    weight: 1.0\n    weight: 5.0\n"),
+            ["line 5:", "duplicate key 'weight'", "line 4"],
+        ),
+        (
+            "name: t\ndatasets:\n" + _entry_yaml().replace("{primary: image_top}", "{primary: a, primary: b}"),
+            ["line 9:", "duplicate key 'primary' (first at line 9)"],
+        ),
+    ],
+    ids=["top", "entry", "flow"],
+)
+def test_duplicate_yaml_keys_are_refused(tmp_path, text, needles):
+    path = _write_text(tmp_path, text)
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, env={})
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: "), msg
+    for needle in needles:
+        assert needle in msg, (needle, msg)
+
+
+def test_error_messages_quote_at_most_a_few_hundred_characters(tmp_path):
+    for doc, field in [
+        (_doc(_entry(weight="x" * 100_000)), "'weight'"),
+        (_doc(_entry(name="n" * 100_000)), "'name'"),
+        (_doc(_entry(robot_type=["r" * 1000] * 100)), "'robot_type'"),
+        (_doc(_entry(images={"primary": "p", "b" * 100_000: "cam"})), "'images'"),
+        (_doc(chunk_length="c" * 100_000), "'chunk_length'"),
+    ]:
+        with pytest.raises(ManifestError) as err:
+            load_manifest(_write(tmp_path, doc), env={})
+        msg = str(err.value)
+        assert field in msg and len(msg) < 1000 and "..." in msg, msg[:2000]
+
+
+@pytest.mark.parametrize(
+    ("doc", "needles"),
+    [
+        (_doc(_entry(name="evil\n")), ["'name'", "letters, digits"]),
+        (_doc(_entry(name="_build")), ["'name'", "reserved", "_build"]),
+        (_doc(_entry(name="plots")), ["'name'", "reserved", "plots"]),
+        (_doc(_entry(name="PLOTS")), ["'name'", "reserved"]),
+        (_doc(_entry(name="a" * 129)), ["'name'", "at most 128"]),
+        (
+            _doc(_entry(action_space="arm\n"), action_spaces={"arm\n": {"dim": 7}}),
+            ["action_spaces", "letters, digits"],
+        ),
+        (_doc(action_spaces={7: {"dim": 7}}), ["action_spaces", "letters, digits"]),
+        (_doc(_entry(), _entry(name="ARM_A")), ["dataset 'ARM_A'", "'name'", "duplicate", "case"]),
+    ],
+    ids=["newline", "_build", "plots", "PLOTS", "long", "space_newline", "space_int", "case_duplicate"],
+)
+def test_bad_names_are_refused(tmp_path, doc, needles):
+    path = _write(tmp_path, doc)
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, env={})
+    msg = str(err.value)
+    assert msg.startswith(str(path)), msg
+    for needle in needles:
+        assert needle in msg, (needle, msg)
+
+
+def test_reserved_names_cover_what_the_build_writes_at_the_soup_root():
+    from flower_data.build import STATE_DIR
+    from flower_data.manifest import RESERVED_NAMES
+    from flower_data.soup import SOUP_FILE
+
+    assert {STATE_DIR, "plots", SOUP_FILE, "report.md"} <= RESERVED_NAMES
+
+
+@pytest.mark.parametrize(
+    ("doc", "needles"),
+    [
+        (_doc(_entry(weight=1e308), _entry(name="arm_b", weight=1e308)), ["'weight'", "1e-06", "1e+06"]),
+        (_doc(_entry(weight=1e-9)), ["'weight'", "1e-06"]),
+        (_doc(seed=-1), ["'seed'", "0 <= seed < 2**32"]),
+        (_doc(seed=2**32), ["'seed'", "2**32"]),
+        (_doc(chunk_length=10**12), ["'chunk_length'", "[1, 256]"]),
+        (_doc(image_size=[100000, 100000]), ["'image_size'", "[16, 2048]"]),
+        (_doc(image_size=[8, 224]), ["'image_size'", "[16, 2048]"]),
+        (_doc(_entry(control_hz=1e9)), ["dataset 'arm_a'", "'control_hz'", "1000"]),
+        (
+            _doc(_entry(action_space="big"), action_spaces={"big": {"dim": 100_000}}),
+            ["action_spaces", "'big'", "'dim'", "[1, 256]"],
+        ),
+    ],
+    ids=[
+        "weights_1e308",
+        "weight_tiny",
+        "seed_negative",
+        "seed_2_32",
+        "chunk_1e12",
+        "image_huge",
+        "image_tiny",
+        "hz_huge",
+        "dim_huge",
+    ],
+)
+def test_numbers_out_of_bounds_are_refused(tmp_path, doc, needles):
+    """Values the build cannot use (shares summing to inf, a seed numpy refuses, a chunk or image
+    too large to allocate) fail the check, with the bound in the message."""
+    path = _write(tmp_path, doc)
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, env={})
+    msg = str(err.value)
+    assert msg.startswith(str(path)), msg
+    for needle in needles:
+        assert needle in msg, (needle, msg)
