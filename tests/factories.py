@@ -24,7 +24,7 @@ import numpy as np
 
 from flower_data import synth
 from flower_data.synth import TwinEpisode
-from flower_data.synth_specs import RLDS_SPECS
+from flower_data.synth.specs import RLDS_SPECS
 
 __all__ = [
     "TwinEpisode",

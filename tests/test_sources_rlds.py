@@ -19,7 +19,7 @@ from flower_data import synth
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
 from flower_data.sources import open_source
 from flower_data.sources.rlds import RldsSource
-from flower_data.synth_specs import RLDS_SPECS
+from flower_data.synth.specs import RLDS_SPECS
 
 EPISODES, SEED = 5, 1
 

@@ -22,7 +22,7 @@ import pytest
 from flower_data.episode import EpisodeError, RawEpisode, Skip
 from flower_data.sources import open_source
 from flower_data.sources.rlds import RldsSource
-from flower_data.synth_specs import RLDS_SPECS
+from flower_data.synth.specs import RLDS_SPECS
 
 EPISODES, SEED = 4, 3
 

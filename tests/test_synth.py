@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from flower_data import synth
-from flower_data.synth_specs import RLDS_SPECS
-from flower_data.synth_values import FRANKA_LOWER, FRANKA_UPPER
+from flower_data.synth.specs import RLDS_SPECS
+from flower_data.synth.values import FRANKA_LOWER, FRANKA_UPPER
 
 
 def _digests(root: Path) -> dict[str, str]:
@@ -119,7 +119,7 @@ def test_droid_joints_success_failure_and_empty_instructions() -> None:
 
 
 def test_libero_gripper_and_image_orientation() -> None:
-    from flower_data.synth_values import frames
+    from flower_data.synth.values import frames
 
     ep = synth.generate("libero_10_no_noops", 2)[0]
     assert set(np.unique(ep.steps["action"][:, 6])) == {-1.0, 1.0}

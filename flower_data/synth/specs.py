@@ -1,7 +1,7 @@
 """Feature specs of the real RLDS releases the synthetic twins copy (``flower_data.synth``).
 
 Each spec follows the release's ``features.json`` / TFDS catalog entry: flattened keys, per-step
-shapes, dtypes, image sizes and encodings. Values come from ``flower_data.synth_values``.
+shapes, dtypes, image sizes and encodings. Values come from ``flower_data.synth.values``.
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@
     write(dataset, out, episodes, seed) ──► Path              one twin on disk
     write_all(out, episodes, seed) ──► {dataset: Path}        all nine (eight soup datasets + raw LIBERO)
 
-Layouts (facts in ``shared/DATASETS.md``; feature keys, dtypes, image sizes and encodings follow
-the real releases' ``features.json``):
+Layouts (feature keys, dtypes, image sizes and encodings follow the real releases' ``features.json``;
+the formats are described in docs/datasets.md):
 
 * RLDS (TFDS TFRecord), ``<out>/<name>/<version>/``: ``bridge_dataset`` 1.0.0,
   ``fractal20220817_data`` 0.1.0, ``cmu_play_fusion`` 0.1.0, ``dobbe`` 0.1.0, ``droid`` 1.0.1,
@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from flower_data.synth_specs import RLDS_SPECS, FieldSpec, RldsSpec
-from flower_data.synth_values import kitchen_episode, libero_hdf5_episode, rlds_episode
+from flower_data.synth.specs import RLDS_SPECS, FieldSpec, RldsSpec
+from flower_data.synth.values import kitchen_episode, libero_hdf5_episode, rlds_episode
 
 __all__ = [
     "DATASETS",
@@ -337,7 +337,3 @@ def main(argv: list[str] | None = None, *, echo: Callable[[str], None] = print) 
         path = write(name, args.out, args.episodes, args.seed)
         echo(f"{name:24s} {path}")
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

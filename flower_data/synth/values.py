@@ -1,5 +1,5 @@
 """Value generators for ``flower_data.synth``: one function per source, returning flattened step
-fields ``[T, ...]`` and flattened episode fields in the conventions ``shared/DATASETS.md`` states
+fields ``[T, ...]`` and flattened episode fields in the source datasets' conventions
 (bridge gripper continuous, 1 = open; fractal relative gripper commands; DROID gripper 1 = closed;
 LIBERO gripper -1 open / +1 close, raw HDF5 images upside down, RLDS upright; kitchen gripper continuous, to be binarised).
 """
@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from flower_data.synth_specs import INSTRUCTIONS as _INSTRUCTIONS
-from flower_data.synth_specs import RLDS_SPECS
+from flower_data.synth.specs import INSTRUCTIONS as _INSTRUCTIONS
+from flower_data.synth.specs import RLDS_SPECS
 
 FRANKA_LOWER = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 FRANKA_UPPER = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
@@ -132,7 +132,7 @@ def _bridge(rng: np.random.Generator, i: int, n: int) -> Generated:
     state = f32(np.concatenate([xyz, rpy, grip_state[:, None]], axis=1))
     action = np.zeros((n, 7))
     # Upstream: action t moves state t -> t+1 (plus controller noise); the first step carries an
-    # all-zero action and the last a null motion (DATASETS.md: the transform drops both).
+    # all-zero action and the last a null motion (the dataset's transform drops both; docs/datasets.md).
     delta = np.diff(state[:, :6].astype(np.float64), axis=0)
     action[1 : n - 1, :6] = delta[1:] + rng.normal(0.0, 0.0003, (max(n - 2, 0), 6))
     action[1:, 6] = grip_cmd[1:]
