@@ -35,6 +35,7 @@ report.md.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -94,12 +95,17 @@ class BuildOptions:
     """JPEG quality of the resized images."""
     strict: bool = False
     """Fail on any skipped episode instead of counting it."""
+    allow_foreign_files: bool = False
+    """Build into an output folder that holds files this build did not write (they are left untouched);
+    without it such a folder is refused (``build_driver.inspect_output``)."""
 
     def __post_init__(self) -> None:
         if self.shard_size < 1:
             raise ValueError(f"shard_size must be >= 1, got {self.shard_size}")
         if self.max_episodes_per_task < 1:
             raise ValueError(f"max_episodes_per_task must be >= 1, got {self.max_episodes_per_task}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be in [0, 2**32), got {self.seed}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
 
@@ -149,8 +155,17 @@ def atomic_write_json(path: Path, obj: Any, *, indent: int | None = None) -> Non
         if indent is None
         else json.dumps(obj, indent=indent, sort_keys=True)
     )
-    tmp.write_text(text + "\n")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text + "\n")
+        os.replace(tmp, path)
+    except BaseException as e:
+        # A failed write (a full disk) leaves no temporary file behind and names the file: the
+        # error of a write to an open file names none.
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.filename is None and e.errno is not None:
+            raise OSError(e.errno, e.strerror, str(path)) from e
+        raise
 
 
 #: Source options that turn a reader's own frame check off, by format (see the module docstring).

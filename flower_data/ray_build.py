@@ -11,24 +11,55 @@ Where Ray runs:
   local Ray started here;
 * ``"local"``: always a fresh local Ray (listening on 127.0.0.1 only, no dashboard);
 * ``"auto"`` or ``host:port`` / ``ray://...``: that cluster.
+
+A local Ray started here dies with its driver, even a SIGKILLed one. Ray itself ties its head
+processes to the driver (``PR_SET_PDEATHSIG``), but the raylet's agents then linger for about a
+minute (they try to report to the dead GCS); so a watchdog process (``_watchdog``), told of the
+driver's death by the end of a pipe, SIGKILLs every process of that Ray: those of the driver's
+session with a file open in the Ray's own temporary folder. (A watchdog rather than a process
+group: the driver's group may hold the user's other processes, such as a ``tee``.)
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from flower_data.build import BuildContext
+if TYPE_CHECKING:  # imported lazily: the watchdog process imports this module with the standard library only
+    from flower_data.build import BuildContext
 
 #: Name prefix of the Ray tasks (the worker's process title while running one is ``ray::<name>``).
 TASK_PREFIX = "flower_build"
+#: Prefix of a local Ray's temporary folder (under RAY_TMPDIR, else TMPDIR, else /tmp, as Ray's own).
+TEMP_PREFIX = "flower_ray_"
+#: Seconds the watchdog goes on killing after the driver's death (processes a dying raylet left).
+_WATCH_SECONDS = 20.0
+_watchdog_proc: subprocess.Popen[bytes] | None = None
+
+
+class RayResourceError(ValueError):
+    """No node of the Ray has the resources one task asks for: every task would wait forever."""
+
+
+def resolve_address(address: str | None) -> str:
+    """Where ``init_ray`` goes: ``address``, else RAY_ADDRESS, else ``"local"``."""
+    return address if address is not None else os.environ.get("RAY_ADDRESS") or "local"
 
 
 def init_ray(address: str | None, *, num_cpus: int | None = None, log: Callable[[str], None] = print) -> str:
     """Connect to or start Ray; returns a line saying which. Token authentication is left as Ray sets it."""
-    target = address if address is not None else os.environ.get("RAY_ADDRESS") or "local"
+    target = resolve_address(address)
+    if target == "local" and num_cpus is not None and num_cpus < 1:
+        raise RayResourceError(f"--num-cpus must be >= 1 for a local Ray, got {num_cpus}: it would run no task")
     if target == "local":
         # On Linux Ray replaces 127.0.0.1 by the node's routable IP and listens there; with this set
         # (read when ray is imported) a local, single-node Ray keeps every server on loopback.
@@ -36,8 +67,15 @@ def init_ray(address: str | None, *, num_cpus: int | None = None, log: Callable[
     import ray
 
     if target == "local":
-        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True, configure_logging=False)
-        where = f"started a local Ray ({int(ray.cluster_resources().get('CPU', 0))} CPUs)"
+        # A fresh temporary folder: it names this Ray's processes for the watchdog, and no other
+        # Ray on the machine finds this one through it (Ray's default /tmp/ray is shared).
+        base = os.environ.get("RAY_TMPDIR") or os.environ.get("TMPDIR") or "/tmp"
+        temp_dir = tempfile.mkdtemp(prefix=TEMP_PREFIX, dir=base)
+        _start_watchdog(temp_dir)
+        ray.init(
+            num_cpus=num_cpus, include_dashboard=False, log_to_driver=True, configure_logging=False, _temp_dir=temp_dir
+        )
+        where = f"started a local Ray ({int(ray.cluster_resources().get('CPU', 0))} CPUs; logs under {temp_dir})"
     else:
         if num_cpus is not None:
             log("note: --num-cpus only applies to a local Ray; ignored when joining a cluster")
@@ -47,11 +85,94 @@ def init_ray(address: str | None, *, num_cpus: int | None = None, log: Callable[
     return where
 
 
+def check_resources(cpus_per_task: float, memory_per_task: int = 0) -> None:
+    """Fail unless some alive node of the connected Ray has ``cpus_per_task`` CPUs and
+    ``memory_per_task`` bytes of memory: Ray would queue a task that fits no node forever."""
+    import ray
+
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    if any(r.get("CPU", 0) >= cpus_per_task and r.get("memory", 0) >= memory_per_task for r in nodes):
+        return
+    cpus = max((r.get("CPU", 0) for r in nodes), default=0)
+    mem = max((r.get("memory", 0) for r in nodes), default=0)
+    need = f"{cpus_per_task:g} CPUs" + (f" and {memory_per_task >> 20} MiB" if memory_per_task else "")
+    raise RayResourceError(
+        f"no node of the Ray has the {need} a task asks for (--cpus-per-task, --memory-per-task; the largest "
+        f"node has {cpus:g} CPUs, {int(mem) >> 20} MiB, {len(nodes)} node(s)): every task would wait forever"
+    )
+
+
+def _start_watchdog(temp_dir: str) -> None:
+    """Start the process that kills the local Ray of ``temp_dir`` once this driver is gone."""
+    global _watchdog_proc
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    code = "from flower_data.ray_build import _watchdog; _watchdog()"
+    # Its own session: a Ctrl-C at the terminal does not kill it before it has done its work.
+    _watchdog_proc = subprocess.Popen(
+        [sys.executable, "-c", code, temp_dir, str(os.getpid()), str(os.getsid(0))],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
+    )
+
+
+def ray_pids(temp_dir: str, sid: int, exclude: Sequence[int] = ()) -> list[int]:
+    """Processes of session ``sid`` with a file open under ``temp_dir`` (a Ray's own logs and
+    sockets are there), except ``exclude``."""
+    prefix = os.path.realpath(temp_dir) + "/"  # what /proc/<pid>/fd links show
+    found: list[int] = []
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit() or int(entry.name) in exclude:
+            continue
+        pid = int(entry.name)
+        try:
+            if os.getsid(pid) != sid:
+                continue
+            fds = os.listdir(f"/proc/{pid}/fd")
+            if any(os.readlink(f"/proc/{pid}/fd/{fd}").startswith(prefix) for fd in fds):
+                found.append(pid)
+        except OSError:  # gone meanwhile, or not ours to look at
+            continue
+    return found
+
+
+def _watchdog() -> None:
+    """Main of the watchdog process: argv temp dir, driver pid, driver session. Waits for the end of
+    stdin (the driver closed the pipe or died), then SIGKILLs that Ray's processes until none is left."""
+    temp_dir, driver, sid = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.stdin.buffer.read()
+    deadline = time.monotonic() + _WATCH_SECONDS
+    quiet = 0
+    while quiet < 3 and time.monotonic() < deadline:
+        pids = ray_pids(temp_dir, sid, exclude=(driver, os.getpid()))
+        for pid in pids:
+            with contextlib.suppress(OSError):  # gone meanwhile
+                os.kill(pid, signal.SIGKILL)
+        quiet = 0 if pids else quiet + 1
+        time.sleep(0.2)
+
+
 def shutdown_ray() -> None:
+    """Stop or leave Ray; a local Ray's watchdog then kills whatever of it is left, and exits."""
+    global _watchdog_proc
     import ray
 
     if ray.is_initialized():
         ray.shutdown()
+    if _watchdog_proc is not None:
+        proc, _watchdog_proc = _watchdog_proc, None
+        assert proc.stdin is not None
+        proc.stdin.close()
+        try:
+            proc.wait(_WATCH_SECONDS + 10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -9,8 +9,11 @@ Without a cluster it starts a local Ray itself (on 127.0.0.1, no dashboard):
 
     python pipelines/build_soup.py --manifest manifests/demo.yaml --output data/soups/demo --num-cpus 2
 
-Rerunning into the same --output resumes (verified shards are kept). Stages, options and the
-report: docs/build_soup.md.
+Rerunning into the same --output resumes (verified shards are kept). An --output that holds
+files the build did not write is refused unless --allow-foreign-files (then they are left
+untouched). Every error (bad manifest or options, bad data policy, an output it cannot write, a
+Ray without the CPUs a task asks for) is one line, ``build_soup: error: ...``, and exit status 2.
+Stages, options and the report: docs/build_soup.md.
 """
 
 from __future__ import annotations
@@ -19,10 +22,12 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
-from flower_data.build import BuildError, BuildOptions
-from flower_data.build_driver import run_build
+from flower_data.build import BuildError, BuildOptions, Executor
+from flower_data.build_driver import inspect_output, run_build
 from flower_data.manifest import ManifestError, check_sources, load_manifest
+from flower_data.ray_build import RayResourceError, resolve_address
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -36,6 +41,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality of stored images (default 95)")
     p.add_argument("--strict", action="store_true", help="fail on any skipped episode instead of counting it")
     p.add_argument(
+        "--allow-foreign-files",
+        action="store_true",
+        help="build into an --output that holds files this build did not write (they are left untouched; "
+        "default: refuse such a folder)",
+    )
+    p.add_argument(
         "--address",
         default=None,
         help="Ray to use: 'local' (start one here), 'auto', host:port or ray://...; "
@@ -48,11 +59,50 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def main(argv: list[str] | None = None) -> int:
+def check_ray_args(args: argparse.Namespace) -> None:
+    """Resource options that would leave every task waiting forever, refused before Ray starts."""
+    if args.cpus_per_task <= 0:
+        raise RayResourceError(f"--cpus-per-task must be > 0, got {args.cpus_per_task:g}")
+    if args.memory_per_task < 0:
+        raise RayResourceError(f"--memory-per-task must be >= 0, got {args.memory_per_task}")
+    if resolve_address(args.address) == "local" and args.num_cpus is not None:
+        if args.num_cpus < 1:
+            raise RayResourceError(
+                f"--num-cpus must be >= 1 for a local Ray, got {args.num_cpus}: it would run no task"
+            )
+        if args.cpus_per_task > args.num_cpus:
+            raise RayResourceError(
+                f"--cpus-per-task {args.cpus_per_task:g} is more than the local Ray's --num-cpus {args.num_cpus}: "
+                "no task could start"
+            )
+
+
+def _cause(e: BaseException) -> BaseException:
+    # A task's exception arrives wrapped by Ray (a RayTaskError that is also of the task's type); its
+    # message is the remote traceback, the original exception is its ``cause``.
+    cause = getattr(e, "cause", None)
+    return cause if isinstance(cause, BaseException) else e
+
+
+def os_error_line(e: OSError, output: str) -> str:
+    """One line for an OSError of the build, naming the path: the file where the error names one
+    (a write to an open file names none; then the output folder)."""
+    where = e.filename if e.filename is not None else (output if e.errno is not None else None)
+    what = f"[Errno {e.errno}] {e.strerror}" if e.errno is not None else str(e)
+    if where is None:
+        return f"build_soup: error: {what}"
+    where = os.fsdecode(where)
+    inside = os.path.abspath(where) == output or os.path.abspath(where).startswith(output.rstrip("/") + "/")
+    return f"build_soup: error: {'cannot write ' if inside else ''}{where}: {what}"
+
+
+def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> int:
+    """Run the build; returns the exit status. ``executor`` replaces Ray (tests run in-process with
+    ``build.LocalExecutor``; the Ray options are then not used)."""
     args = parse_args(argv)
     t0 = time.perf_counter()
     try:
-        # Everything about the manifest is checked before any Ray work.
+        # Everything about the manifest and the options is checked before any Ray work.
         manifest = load_manifest(args.manifest, data_root=args.data_root)
         check_sources(manifest)
         options = BuildOptions(
@@ -62,24 +112,50 @@ def main(argv: list[str] | None = None) -> int:
             seed=manifest.seed if args.seed is None else args.seed,
             jpeg_quality=args.jpeg_quality,
             strict=args.strict,
+            allow_foreign_files=args.allow_foreign_files,
         )
+        if executor is None:
+            check_ray_args(args)
+        # The output too: a foreign folder or one that cannot be created fails before Ray starts.
+        inspect_output(
+            Path(options.output), [d.name for d in manifest.datasets], allow_foreign=args.allow_foreign_files
+        )
+        os.makedirs(options.output, exist_ok=True)
     except (ManifestError, ValueError) as e:
         print(f"build_soup: error: {e}", file=sys.stderr)
         return 2
-
-    from flower_data.ray_build import RayExecutor, init_ray, shutdown_ray
-
-    init_ray(args.address, num_cpus=args.num_cpus)
-    executor = RayExecutor(
-        cpus_per_task=args.cpus_per_task, memory_per_task=args.memory_per_task << 20, max_retries=args.max_retries
-    )
-    try:
-        result = run_build(manifest, options, executor)
-    except BuildError as e:
-        print(f"build_soup: error: {e}", file=sys.stderr)
+    except OSError as e:
+        print(os_error_line(e, os.path.abspath(args.output)), file=sys.stderr)
         return 2
+
+    started = False
+    try:
+        if executor is None:
+            from flower_data.ray_build import RayExecutor, check_resources, init_ray
+
+            started = True
+            init_ray(args.address, num_cpus=args.num_cpus)
+            check_resources(args.cpus_per_task, args.memory_per_task << 20)
+            executor = RayExecutor(
+                cpus_per_task=args.cpus_per_task,
+                memory_per_task=args.memory_per_task << 20,
+                max_retries=args.max_retries,
+            )
+        result = run_build(manifest, options, executor)
+    except Exception as e:
+        cause = _cause(e)
+        if isinstance(cause, OSError):
+            print(os_error_line(cause, options.output), file=sys.stderr)
+            return 2
+        if isinstance(cause, BuildError | RayResourceError):
+            print(f"build_soup: error: {cause}", file=sys.stderr)
+            return 2
+        raise
     finally:
-        shutdown_ray()
+        if started:
+            from flower_data.ray_build import shutdown_ray
+
+            shutdown_ray()
     print(f"build_soup: done in {time.perf_counter() - t0:.1f} s")
     print(f"  soup index: {result.soup_path}")
     print(f"  report:     {result.report_path}")
