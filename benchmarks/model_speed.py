@@ -27,10 +27,12 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # model_factories: tests only, not installed
 
-from flower_train.config import MODEL_PRESETS, model_preset
+from model_factories import SPACES, make_batch
+
 from flower_train.model import FlowerPolicy, build_tiny_tokenizer
-from flower_train.model.testing import SPACES, make_batch
+from flower_train.model.config import MODEL_PRESETS, model_preset
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 

@@ -18,7 +18,7 @@ Before anything is loaded, `verify_checkpoint` checks each file's size and sha25
 and raises `CheckpointError` naming the file; `--resume auto` takes the newest checkpoint that
 verifies and reports the ones it skipped. Checkpoints written before checksums were recorded load
 with a warning that they cannot be verified. Hashing streams each file in 8 MiB chunks, a few files
-at a time in threads (hashlib releases the GIL): about 1 GB/s per file, seconds for the 947M model.
+at a time in threads (hashlib releases the GIL).
 
 Trust: optimizer.bin and random_states_*.pkl are read by accelerate with torch.load. Load
 training-state checkpoints only from places you trust: the checksums catch damage, not tampering.

@@ -127,7 +127,7 @@ def plot_schedule(preset: str, out: str | Path, *, max_steps: int | None = None,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from flower_train.schedule import lr_at
+    from flower_train.optim import lr_at
     from flower_train.train_config import train_preset
 
     cfg = train_preset(preset)

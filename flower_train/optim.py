@@ -1,4 +1,4 @@
-"""Learning-rate schedules (pure functions of the optimiser step) and the two-optimiser builder.
+"""The two AdamW optimisers and their learning-rate schedules (pure functions of the optimiser step).
 
 `lr_at(k, side, max_steps)` is the learning rate used for optimiser update number k+1, i.e. after k
 updates have been applied. It depends on nothing else: not on the process count, not on gradient
@@ -6,7 +6,7 @@ accumulation, not on a scheduler object's internal counter. The trainer writes i
 param_group before each update (no LambdaLR: accelerate's prepared scheduler would step
 num_processes times per update unless told otherwise).
 
-Tri-stage over T steps with phases (r0, r1, r2) -> W = r0*T, Hd = r1*T, D = r2*T (FLOWER.md):
+Tri-stage over T steps with phases (r0, r1, r2) -> W = r0*T, Hd = r1*T, D = r2*T (docs/pretrain.md):
 
     k <  W             lr = init + (peak - init) * k / W            (linear warm-up)
     k <  W + Hd        lr = peak                                    (hold)

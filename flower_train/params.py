@@ -14,10 +14,16 @@ import dataclasses
 import json
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-from flower_train.config import MODEL_PRESETS, ModelConfig, model_preset
+from flower_data.action_spaces import BUILTIN_SPACES, ActionSpace
+from flower_train.model.config import MODEL_PRESETS, ModelConfig, model_preset
+
+if TYPE_CHECKING:
+    from flower_train.model.action_heads import SpaceLike
+    from flower_train.model.flower import FlowerPolicy
 
 # The paper's table (FLOWER, CoRL 2025), in parameters.
 PAPER = {
@@ -34,8 +40,8 @@ PAPER = {
     "total": 947e6,
 }
 
-# Built-in action spaces of the soup registry (DESIGN.md), used when none are given.
-DEFAULT_ACTION_SPACES = "eef_delta:7,joint_pos:8,joint_pos_bimanual:14"
+# The registry's built-in action spaces, used when --action-spaces is not given.
+DEFAULT_ACTION_SPACES: tuple[ActionSpace, ...] = tuple(BUILTIN_SPACES.values())
 
 COMPONENTS = (
     ("vit", "ViT (DaViT tower)", ("vlm.vision_tower.",)),
@@ -53,7 +59,7 @@ COMPONENTS = (
 )
 
 
-def parse_action_spaces(text: str) -> list[dict[str, object]]:
+def parse_action_spaces(text: str) -> list[dict[str, Any]]:
     """'name:dim,name:dim' -> [{'name', 'dim'}]."""
     spaces = []
     for item in filter(None, (s.strip() for s in text.split(","))):
@@ -64,7 +70,11 @@ def parse_action_spaces(text: str) -> list[dict[str, object]]:
     return spaces
 
 
-def build_meta_policy(config: ModelConfig, action_spaces: Sequence[object]):  # -> FlowerPolicy
+# The defaults in --action-spaces syntax, for the help text and the table's title.
+DEFAULT_LABEL = ",".join(f"{s.name}:{s.dim}" for s in DEFAULT_ACTION_SPACES)
+
+
+def build_meta_policy(config: ModelConfig, action_spaces: Sequence[SpaceLike]) -> FlowerPolicy:
     """The policy on the meta device, Florence-2 built from config (no weights, no download)."""
     from flower_train.model import FlowerPolicy, build_tiny_tokenizer
 
@@ -73,7 +83,7 @@ def build_meta_policy(config: ModelConfig, action_spaces: Sequence[object]):  # 
         return FlowerPolicy(config, action_spaces, tokenizer=build_tiny_tokenizer())
 
 
-def count_parameters(policy: torch.nn.Module) -> dict[str, int]:
+def count_parameters(policy: FlowerPolicy) -> dict[str, int]:
     """Parameters per component (keys of COMPONENTS) plus 'total'; every parameter lands in one."""
     counts = {key: 0 for key, _, _ in COMPONENTS}
     for name, p in policy.named_parameters():
@@ -113,11 +123,14 @@ def format_table(counts: dict[str, int], *, with_paper: bool) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="flower", choices=sorted(MODEL_PRESETS))
-    ap.add_argument("--action-spaces", default=DEFAULT_ACTION_SPACES, help="comma list of name:dim")
+    ap.add_argument("--action-spaces", help=f"comma list of name:dim (default: the built-ins, {DEFAULT_LABEL})")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = ap.parse_args(argv)
+    spaces: Sequence[SpaceLike] = DEFAULT_ACTION_SPACES
     try:
-        policy = build_meta_policy(model_preset(args.preset), parse_action_spaces(args.action_spaces))
+        if args.action_spaces is not None:
+            spaces = parse_action_spaces(args.action_spaces)
+        policy = build_meta_policy(model_preset(args.preset), spaces)
     except ValueError as e:  # a malformed --action-spaces: the user's to fix
         ap.error(str(e))
     counts = count_parameters(policy)
@@ -125,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         json.dump({"preset": args.preset, "counts": counts, "paper": PAPER}, sys.stdout, indent=2)
         print()
     else:
-        print(f"FLOWER parameters, preset {args.preset!r}, action spaces {args.action_spaces}")
+        print(f"FLOWER parameters, preset {args.preset!r}, action spaces {args.action_spaces or DEFAULT_LABEL}")
         print(format_table(counts, with_paper=args.preset == "flower"))
     return 0
 

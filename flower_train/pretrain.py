@@ -1,4 +1,4 @@
-"""Pretrain FLOWER on a soup with accelerate: two AdamW optimisers, the paper's schedules, exact resume.
+"""Pretrain FLOWER on a soup with accelerate: the command line, config resolution and the run's setup.
 
     python -m flower_train.pretrain --preset debug --soup data/demo/soup/soup.json --output runs/demo --max-steps 300
     accelerate launch -m flower_train.pretrain --preset flower --soup SOUP.json --output RUN [--set key=value ...]
@@ -8,23 +8,17 @@
 Writes RUN/config.json (the resolved config), RUN/metrics.jsonl (flower_train/metrics.py),
 RUN/tensorboard/, RUN/checkpoints/step-<k>/ (flower_train/checkpoint.py), RUN/final/ (the model's
 save_pretrained, with the soup's statistics and action spaces) and RUN/plots/training.png.
-
-One optimiser step = grad_accum micro-batches of run.batch_size per process. The learning rate of
-step k comes from `schedule.lr_at(k, ...)` and is written into the param groups before the update:
-it is the same for any number of processes. accelerate is imported in this module only.
+The optimisation itself (steps, metrics window, checkpoints, export) is flower_train/trainer.py;
+docs/pretrain.md describes the run.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
-import math
 import os
-import shutil
 import sys
-import time
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,18 +26,8 @@ from typing import Any
 
 import torch
 
-from flower_train.checkpoint import (
-    CheckpointError,
-    list_checkpoints,
-    load_checkpoint,
-    load_ema,
-    resolve_resume,
-    restore_rng,
-    save_checkpoint,
-    write_json_atomic,
-)
-from flower_train.metrics import PLOT, MetricsWriter, plot_metrics, read_metrics, truncate_metrics
-from flower_train.schedule import build_optimizers, lr_at, set_lr
+from flower_train.checkpoint import CheckpointError, list_checkpoints, resolve_resume, write_json_atomic
+from flower_train.metrics import PLOT, plot_metrics, read_metrics, truncate_metrics
 from flower_train.train_config import ConfigError, TrainConfig, apply_overrides, config_diff, to_dict, train_preset
 
 # Keys that may change between a run and its resumption without breaking exactness of what follows.
@@ -113,59 +97,7 @@ def check_world_size(num_processes: int, env: Mapping[str, str] | None = None) -
         )
 
 
-# --- helpers -----------------------------------------------------------------------------------
-
-
-def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in batch.items():
-        if isinstance(v, torch.Tensor):
-            out[k] = v.to(device, non_blocking=True)
-        elif isinstance(v, Mapping):
-            out[k] = to_device(v, device)
-        else:
-            out[k] = v
-    return out
-
-
-class EMA:
-    """Exponential moving average of the trainable weights, in fp32."""
-
-    def __init__(self, model: torch.nn.Module, decay: float) -> None:
-        self.decay = decay
-        self.params = {n: p for n, p in model.named_parameters() if p.requires_grad}
-        self.shadow = {n: p.detach().float().clone() for n, p in self.params.items()}
-
-    @torch.no_grad()
-    def update(self) -> None:
-        names = list(self.params)
-        shadow = [self.shadow[n] for n in names]
-        torch._foreach_mul_(shadow, self.decay)
-        torch._foreach_add_(shadow, [self.params[n].detach().float() for n in names], alpha=1.0 - self.decay)
-
-    @contextlib.contextmanager
-    def swapped_in(self):
-        """Temporarily put the EMA weights into the model (for export)."""
-        saved = {n: p.detach().clone() for n, p in self.params.items()}
-        with torch.no_grad():
-            for n, p in self.params.items():
-                p.copy_(self.shadow[n].to(p.dtype))
-        try:
-            yield
-        finally:
-            with torch.no_grad():
-                for n, p in self.params.items():
-                    p.copy_(saved[n])
-
-
-def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, Mapping):
-            out.update(_flat(v, f"{prefix}{k}/"))
-        else:
-            out[f"{prefix}{k}"] = v if isinstance(v, int | float | str | bool) else str(v)
-    return out
+# --- resuming ----------------------------------------------------------------------------------
 
 
 def _check_resume_config(run_dir: Path, cfg_dict: dict[str, Any], max_steps_dependent: bool) -> None:
@@ -226,18 +158,17 @@ def _resolve_resume(acc: Any, resume: str | None, run_dir: Path) -> Path | None:
 def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resume: str | None) -> dict[str, Any]:
     """Run (or continue) one pretraining run; returns a summary (final step, last loss, paths)."""
     from accelerate.utils import set_seed
-    from tqdm.auto import tqdm
 
     from flower_data.soup import load_soup
     from flower_data.streaming import make_loader
     from flower_train.model.flower import FlowerPolicy
+    from flower_train.trainer import Trainer
 
     run_dir.mkdir(parents=True, exist_ok=True)
     acc = make_accelerator(cfg, run_dir)
     check_world_size(acc.num_processes)
     rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
     run, optim = cfg.run, cfg.optim
-    max_steps = run.max_steps
 
     soup = load_soup(soup_path)
     if soup.chunk_length != cfg.model.chunk_length:
@@ -258,43 +189,27 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
         record = {"preset": preset, "soup": soup_path, "world_size": world, **cfg_dict}
         write_json_atomic(run_dir / "config.json", record)
 
-    dataset_names = [d.name for d in soup.datasets]
     space_names = [s.name for s in soup.action_spaces]
-
     set_seed(run.seed)  # identical initial weights on every rank
     model = FlowerPolicy(
         cfg.model,
         [s.to_dict() for s in soup.action_spaces],
         {d.name: d.statistics.to_dict() for d in soup.datasets},
-        dataset_names=dataset_names,
+        dataset_names=[d.name for d in soup.datasets],
     )
-    skip = model.no_weight_decay_names()
-    model.to(acc.device)
-    opt_flow, opt_vlm = build_optimizers(
-        model.named_flow_parameters(),
-        model.named_vlm_parameters(),
-        lambda n, p: n in skip,
-        optim,
-        max_steps,
-        fused=acc.device.type == "cuda",
-    )
-    flow_params, vlm_params = model.flow_parameters(), model.vlm_parameters()
-    model, opt_flow, opt_vlm = acc.prepare(model, opt_flow, opt_vlm)
-    ema = EMA(acc.unwrap_model(model), optim.ema_decay) if optim.ema_decay is not None else None
-    set_seed(run.seed, device_specific=True)  # distinct flow noise and dropout per rank
+    trainer = Trainer(cfg, model, acc)
 
-    dev = acc.device
     loader_kwargs: dict[str, Any] = {"batch_size": run.batch_size, "rank": rank, "world_size": world}
     loader_kwargs |= {"num_workers": run.num_workers, "seed": run.seed, "train": True, "cache_dir": run.cache_dir}
-    loader_kwargs["pin_memory"] = dev.type == "cuda"
+    loader_kwargs["pin_memory"] = acc.device.type == "cuda"
     if run.shuffle_buffer is not None:
         loader_kwargs["shuffle_buffer"] = run.shuffle_buffer
     loader = make_loader(soup, views=cfg.model.image_views, **loader_kwargs)
 
-    step, rng_state = 0, None
+    rng_state = None
     if ckpt is not None:
         try:
-            meta, loader_state, rng_state = load_checkpoint(acc, ckpt, verify=False)  # verified above
+            loader_state, rng_state = trainer.load_checkpoint(ckpt, verify=False)  # verified above
         except RuntimeError as e:
             if "Error(s) in loading state_dict" not in str(e):
                 raise
@@ -304,152 +219,18 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
                 f"{str(e).splitlines()[0]}"
             ) from e
         loader.load_state_dict(loader_state)
-        step = int(meta["step"])
-        if ema is not None:
-            saved = load_ema(ckpt)
-            if saved is None:
-                raise ValueError(f"{ckpt}: EMA is on but the checkpoint has no ema.safetensors")
-            ema.shadow = {n: saved[n].to(acc.device) for n in ema.shadow}
     if resume is not None and main:  # drop what a killed run logged after its last checkpoint (all of it if none)
-        truncate_metrics(run_dir, step)
-    keys_file = None
-    if run.debug_keys:
-        (run_dir / "debug").mkdir(exist_ok=True)
-        keys_path = run_dir / "debug" / f"keys_rank{rank}.jsonl"
-        if keys_path.exists():
-            kept = [ln for ln in keys_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
-            keys_path.write_text("".join(ln + "\n" for ln in kept))
-        keys_file = open(keys_path, "a")  # noqa: SIM115 (kept open for the whole run)
+        truncate_metrics(run_dir, trainer.step)
 
-    if run.tensorboard:
-        acc.init_trackers("tensorboard", config=_flat(cfg_dict))
-    metrics = MetricsWriter(run_dir, enabled=main)
-    batches = iter(loader)
-    if rng_state is not None:
-        # After iter(): a DataLoader draws its worker seed from the global RNG when its iterator starts.
-        restore_rng(rng_state)
-
-    model.train()
-    n_ds, n_sp = len(dataset_names), len(space_names)
-    clip_flow = optim.flow.grad_clip if optim.flow.grad_clip is not None else math.inf
-    clip_vlm = optim.vlm.grad_clip if optim.vlm.grad_clip is not None else math.inf
-
-    def fresh_window() -> dict[str, Any]:
-        z = torch.zeros
-        return {"loss": z((), dtype=torch.float64, device=dev), "micro": 0, "steps": 0, "skipped": 0,
-                "ds_sum": z(n_ds, dtype=torch.float64, device=dev), "ds_cnt": z(n_ds, dtype=torch.float64, device=dev),
-                "sp_sum": z(n_sp, dtype=torch.float64, device=dev), "sp_cnt": z(n_sp, dtype=torch.float64, device=dev),
-                "gn_flow": 0.0, "gn_vlm": 0.0, "wait": 0.0, "time": 0.0}  # fmt: skip
-
-    win = fresh_window()
-    last_saved = step if ckpt is not None else -1
-    last_loss = float("nan")
-    bar = tqdm(total=max_steps, initial=step, disable=not main, desc="pretrain", dynamic_ncols=True)
-    while step < max_steps:
-        t0 = time.perf_counter()
-        lr_f, lr_v = lr_at(step, optim.flow, max_steps), lr_at(step, optim.vlm, max_steps)
-        set_lr(opt_flow, lr_f)
-        set_lr(opt_vlm, lr_v)
-        for micro in range(optim.grad_accum):
-            tw = time.perf_counter()
-            batch = next(batches)
-            win["wait"] += time.perf_counter() - tw
-            batch = to_device(batch, dev)
-            sync = micro == optim.grad_accum - 1
-            with contextlib.nullcontext() if sync else acc.no_sync(model):
-                out = model(batch)
-                acc.backward(out["loss"] / optim.grad_accum)
-            per = out["loss_per_sample"].detach().double()
-            if keys_file is not None:
-                # Keys are "<dataset>/<episode>_<step>" (the loader's), unique across the soup.
-                record = {"step": step + 1, "micro": micro, "loss": float(out["loss"].detach()), "keys": batch["key"]}
-                keys_file.write(json.dumps(record) + "\n")
-            win["loss"] += out["loss"].detach().double()
-            win["micro"] += 1
-            win["ds_sum"].index_add_(0, batch["dataset"], per)
-            win["ds_cnt"].index_add_(0, batch["dataset"], torch.ones_like(per))
-            win["sp_sum"].index_add_(0, batch["action_space"], per)
-            win["sp_cnt"].index_add_(0, batch["action_space"], torch.ones_like(per))
-        gn_f = float(acc.clip_grad_norm_(flow_params, clip_flow))
-        gn_v = float(acc.clip_grad_norm_(vlm_params, clip_vlm))
-        if math.isfinite(gn_f) and math.isfinite(gn_v):
-            opt_flow.step()
-            opt_vlm.step()
-            if ema is not None:
-                ema.update()
-        else:
-            win["skipped"] += 1
-            warnings.warn(f"step {step + 1}: non-finite gradient norm (flow {gn_f}, vlm {gn_v}); update skipped",
-                          stacklevel=1)  # fmt: skip
-        opt_flow.zero_grad(set_to_none=True)
-        opt_vlm.zero_grad(set_to_none=True)
-        step += 1
-        win["steps"] += 1
-        win["gn_flow"] += gn_f
-        win["gn_vlm"] += gn_v
-        win["time"] += time.perf_counter() - t0
-        bar.update(1)
-
-        if step % run.log_every == 0 or step == max_steps:
-            sums = torch.cat([win["loss"].reshape(1), torch.tensor([float(win["micro"])], dtype=torch.float64,
-                              device=dev), win["ds_sum"], win["ds_cnt"], win["sp_sum"], win["sp_cnt"]])  # fmt: skip
-            sums = acc.reduce(sums, reduction="sum")
-            loss = float(sums[0] / sums[1])
-            ds_sum, ds_cnt = sums[2 : 2 + n_ds], sums[2 + n_ds : 2 + 2 * n_ds]
-            sp_sum, sp_cnt = sums[2 + 2 * n_ds : 2 + 2 * n_ds + n_sp], sums[2 + 2 * n_ds + n_sp :]
-            record = {
-                "step": step,
-                "loss": loss,
-                "loss_dataset": {n: float(ds_sum[i] / ds_cnt[i]) for i, n in enumerate(dataset_names) if ds_cnt[i]},
-                "loss_action_space": {n: float(sp_sum[i] / sp_cnt[i]) for i, n in enumerate(space_names) if sp_cnt[i]},
-                "lr_flow": lr_f,
-                "lr_vlm": lr_v,
-                "grad_norm_flow": win["gn_flow"] / win["steps"],
-                "grad_norm_vlm": win["gn_vlm"] / win["steps"],
-                "samples_per_s": win["steps"] * optim.grad_accum * run.batch_size * world / max(win["time"], 1e-9),
-                "data_wait": win["wait"] / max(win["time"], 1e-9),
-                "step_time": win["time"] / win["steps"],
-                "skipped_steps": win["skipped"],
-                "time": time.time(),
-            }
-            last_loss = loss
-            metrics.write(record)
-            if keys_file is not None:
-                keys_file.flush()
-            if run.tensorboard:
-                acc.log({k: v for k, v in _flat(record).items() if isinstance(v, int | float)}, step=step)
-            bar.set_postfix(loss=f"{loss:.4f}", lr_flow=f"{lr_f:.2e}", wait=f"{record['data_wait']:.0%}")
-            win = fresh_window()
-
-        if step % run.save_every == 0 or step == max_steps:
-            save_checkpoint(acc, run_dir, step=step, loader_state=loader.state_dict(), keep_last=run.keep_last,
-                            extra={"preset": preset, "soup": soup_path},
-                            ema_state=ema.shadow if ema is not None else None)  # fmt: skip
-            last_saved = step
-    bar.close()
-    if keys_file is not None:
-        keys_file.close()
-    if last_saved != step:  # resumed at max_steps: nothing ran, but leave a checkpoint for the final step
-        save_checkpoint(acc, run_dir, step=step, loader_state=loader.state_dict(), keep_last=run.keep_last)
-
-    final = run_dir / "final"
-    if main:
-        tmp = run_dir / ".tmp-final"
-        shutil.rmtree(tmp, ignore_errors=True)
-        policy = acc.unwrap_model(model)
-        with ema.swapped_in() if ema is not None else contextlib.nullcontext():
-            policy.save_pretrained(tmp)
-        write_json_atomic(tmp / "training.json", {"step": step, "ema": ema is not None, "run": str(run_dir)})
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)
-        metrics.close()
-        if run.plot:
-            records = read_metrics(run_dir)
-            if records:
-                plot_metrics(records, run_dir / PLOT, title=f"{preset} on {soup.name}")
+    last_loss = trainer.fit(loader, run_dir, extra={"preset": preset, "soup": soup_path}, rng_state=rng_state)
+    final = trainer.export(run_dir)
+    if main and run.plot:
+        records = read_metrics(run_dir)
+        if records:
+            plot_metrics(records, run_dir / PLOT, title=f"{preset} on {soup.name}")
     acc.wait_for_everyone()
     acc.end_training()
-    return {"step": step, "loss": last_loss, "final": str(final), "metrics": str(run_dir / "metrics.jsonl")}
+    return {"step": trainer.step, "loss": last_loss, "final": str(final), "metrics": str(run_dir / "metrics.jsonl")}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,9 @@
 """Optimisation and run configuration for pretraining, its presets, and `--set key=value` overrides.
 
-A `TrainConfig` is three sections: `model` (the model engineer's `ModelConfig`, flower_train/config.py),
-`optim` (two AdamW sides with their schedules, accumulation, EMA) and `run` (batch, steps, loader,
-precision, logging, checkpoints). Presets: `train_preset("flower")` is the paper's table (FLOWER.md),
-`train_preset("debug")` a tiny CPU run. Any leaf field is overridable by its dotted path:
+A `TrainConfig` is three sections: `model` (`ModelConfig`, flower_train/model/config.py), `optim`
+(two AdamW sides with their schedules, accumulation, EMA) and `run` (batch, steps, loader,
+precision, logging, checkpoints). Presets: `train_preset("flower")` is the paper's pretraining run
+(docs/pretrain.md), `train_preset("debug")` a tiny CPU run. Any leaf field is overridable by its dotted path:
 
     --set optim.flow.lr=3e-4 --set optim.vlm.schedule.kind=constant --set run.batch_size=16
 
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, Union, get_args, get_origin, get_type_hints
 
 if TYPE_CHECKING:
-    from flower_train.config import ModelConfig
+    from flower_train.model.config import ModelConfig
 
 
 class ConfigError(ValueError):
@@ -36,7 +36,7 @@ Precision = Literal["auto", "bf16", "fp32"]
 
 @dataclass(frozen=True, kw_only=True)
 class ScheduleConfig:
-    """One side's learning-rate schedule, a pure function of the optimiser step (schedule.py)."""
+    """One side's learning-rate schedule, a pure function of the optimiser step (flower_train/optim.py)."""
 
     kind: ScheduleKind = "tri_stage"
     """tri_stage (paper: warm-up, hold, cosine decay), inverse_sqrt (released code's FlowT), constant."""
@@ -166,7 +166,7 @@ class TrainConfig:
     """Everything a pretraining run is built from; written to RUN/config.json."""
 
     model: ModelConfig
-    """The model (flower_train/config.py)."""
+    """The model (flower_train/model/config.py)."""
     optim: OptimConfig
     """Both optimisers and their schedules."""
     run: RunConfig
@@ -174,7 +174,7 @@ class TrainConfig:
 
 
 def _paper_optim(grad_accum: int) -> OptimConfig:
-    # FLOWER.md "Pretraining run": FlowT 1e-5 -> 1e-4 -> 1e-5 over [0.01, 0.39, 0.6] of 600k;
+    # The paper's pretraining run: FlowT 1e-5 -> 1e-4 -> 1e-5 over [0.01, 0.39, 0.6] of 600k;
     # VLM 1e-7 -> 1e-5 -> 1e-6 over [0.1, 0.3, 0.6]. Betas and clipping follow the released code.
     return OptimConfig(
         flow=OptimizerConfig(
@@ -195,7 +195,7 @@ def _paper_optim(grad_accum: int) -> OptimConfig:
 
 def train_preset(name: str) -> TrainConfig:
     """The `flower` (paper) or `debug` (tiny, CPU, minutes) configuration."""
-    from flower_train.config import model_preset
+    from flower_train.model.config import model_preset
 
     if name == "flower":
         return TrainConfig(

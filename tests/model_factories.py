@@ -1,6 +1,7 @@
-"""Factories for tests and benchmarks: action spaces, statistics and batches in the DESIGN.md contract.
+"""Factories for the model's tests and benchmarks: action spaces, statistics and batches (docs/streaming.md).
 
-Nothing here names a dataset; the three action spaces mirror the soup registry's built-ins.
+Nothing here names a dataset. SPACES are the action-space registry's built-ins, as the dicts a
+soup.json carries. Kept out of the installed package; benchmarks put tests/ on sys.path to import it.
 """
 
 from __future__ import annotations
@@ -10,11 +11,9 @@ from typing import Any
 
 import torch
 
-SPACES: tuple[dict[str, Any], ...] = (
-    {"name": "eef_delta", "dim": 7, "gripper": [6]},
-    {"name": "joint_pos", "dim": 8, "gripper": [7]},
-    {"name": "joint_pos_bimanual", "dim": 14, "gripper": [6, 13]},
-)
+from flower_data.action_spaces import BUILTIN_SPACES
+
+SPACES: tuple[dict[str, Any], ...] = tuple(space.to_dict() for space in BUILTIN_SPACES.values())
 
 PROMPTS = (
     "Agent Type: WidowX, Action Space: eef_delta, Task: put the spoon in the pot",

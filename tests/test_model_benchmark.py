@@ -7,10 +7,10 @@ import json
 from pathlib import Path
 
 import torch
+from model_factories import SPACES, make_batch
 
-from flower_train.config import model_preset
 from flower_train.model import FlowerPolicy
-from flower_train.model.testing import SPACES, make_batch
+from flower_train.model.config import model_preset
 
 ROOT = Path(__file__).resolve().parents[1]
 

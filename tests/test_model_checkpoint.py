@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 import torch
+from model_factories import SPACES, make_batch, make_statistics
 from transformers import Florence2ForConditionalGeneration
 
-from flower_train.config import model_preset
 from flower_train.model import FlowerPolicy, build_tiny_tokenizer, florence2_config
-from flower_train.model.testing import SPACES, make_batch, make_statistics
+from flower_train.model.config import model_preset
 
 
 def test_save_load_round_trip_gives_identical_outputs(tmp_path):

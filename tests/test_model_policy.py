@@ -1,4 +1,4 @@
-"""FlowerPolicy on the debug preset: masks, routing, conditioning, gradients, parameter groups."""
+"""FlowerPolicy on the debug preset: masks, routing, conditioning, gradients, the optimisers' parameter groups."""
 
 from __future__ import annotations
 
@@ -6,10 +6,12 @@ import dataclasses
 
 import pytest
 import torch
+from model_factories import PROMPTS, SPACES, make_batch, select
 
-from flower_train.config import ModelConfig, model_preset
 from flower_train.model import FlowerPolicy
-from flower_train.model.testing import PROMPTS, SPACES, make_batch, select
+from flower_train.model.config import ModelConfig, model_preset
+from flower_train.optim import build_optimizers
+from flower_train.train_config import train_preset
 
 ATOL = 1e-5
 
@@ -178,7 +180,7 @@ def test_paper_projection_order_runs():
     assert p.sample(make_batch([1]), steps=2).shape == (1, 8, 14)
 
 
-def test_parameter_groups_partition_trainable_params():
+def test_optimizer_sides_partition_trainable_params():
     p = build(seed=8)
     vlm, flow = p.vlm_parameters(), p.flow_parameters()
     trainable = {id(q) for q in p.parameters() if q.requires_grad}
@@ -196,10 +198,37 @@ def test_parameter_groups_partition_trainable_params():
         "cond_proj.norm.weight",
     ):
         assert name in skip, name
-    for part in ("vlm", "flow"):
-        decay, no_decay = p.parameter_groups(part, 0.1)
-        assert decay["weight_decay"] == 0.1 and no_decay["weight_decay"] == 0.0
-        assert len(decay["params"]) + len(no_decay["params"]) == len(vlm if part == "vlm" else flow)
+
+
+@pytest.mark.parametrize("no_decay_on_vlm", [False, True])
+def test_trainer_weight_decay_per_parameter(no_decay_on_vlm: bool):
+    # The trainer's grouping (build_optimizers, as flower_train/trainer.py calls it) against a rule
+    # written out here: the flow side exempts vectors, the AdaLN adapters and global controllers;
+    # the VLM side decays everything with its own weight decay unless no_decay_on_vlm, which
+    # exempts its vectors and embedding tables.
+    p = build(seed=8)
+    optim = dataclasses.replace(train_preset("debug").optim, no_decay_on_vlm=no_decay_on_vlm)
+    skip = p.no_weight_decay_names()
+    opt_flow, opt_vlm = build_optimizers(
+        p.named_flow_parameters(), p.named_vlm_parameters(), lambda n, q: n in skip, optim, 10
+    )
+    names = {id(q): n for n, q in p.named_parameters()}
+    got = {
+        names[id(q)]: g["weight_decay"] for opt in (opt_flow, opt_vlm) for g in opt.param_groups for q in g["params"]
+    }
+    embeddings = {f"{m}.weight" for m, mod in p.named_modules() if isinstance(mod, torch.nn.Embedding)}
+    want = {}
+    for n, q in p.named_parameters():
+        if not q.requires_grad:
+            continue
+        if n.startswith("vlm."):
+            exempt = no_decay_on_vlm and (q.ndim < 2 or n in embeddings)
+            want[n] = 0.0 if exempt else optim.vlm.weight_decay
+        else:
+            exempt = q.ndim < 2 or ".adaln." in n or n.startswith("heads.global_adaln.")
+            want[n] = 0.0 if exempt else optim.flow.weight_decay
+    assert got == want
+    assert "vlm.flow_token" not in got  # frozen: in neither optimiser
 
 
 def test_debug_preset_learns_a_fixed_batch():

@@ -11,6 +11,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from model_factories import SPACES
 from pretrain_helpers import small_soup
 
 from flower_train.checkpoint import (
@@ -24,7 +25,7 @@ from flower_train.checkpoint import (
     restore_rng,
     save_checkpoint,
 )
-from flower_train.schedule import build_optimizers
+from flower_train.optim import build_optimizers
 from flower_train.train_config import train_preset
 
 
@@ -36,7 +37,7 @@ def trained():
 
     cfg = train_preset("debug")
     torch.manual_seed(0)
-    model = FlowerPolicy(cfg.model, [{"name": "eef_delta", "dim": 7, "gripper": [6]}])
+    model = FlowerPolicy(cfg.model, SPACES[:1])
     opt_f, opt_v = build_optimizers(
         model.named_flow_parameters(), model.named_vlm_parameters(), lambda n, p: False, cfg.optim, 10
     )

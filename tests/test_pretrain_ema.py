@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from flower_train.pretrain import EMA
+from flower_train.ema import EMA
 
 
 def test_ema_update_and_swap() -> None:

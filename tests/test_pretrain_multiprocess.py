@@ -11,7 +11,7 @@ from pretrain_helpers import REPO, env, finish, losses, multi, pretrain_args, re
 from safetensors.torch import load_file
 
 from flower_train.checkpoint import list_checkpoints
-from flower_train.schedule import lr_at
+from flower_train.optim import lr_at
 from flower_train.train_config import apply_overrides, train_preset
 
 # Fixed schedule length, so that a 4-step run continued to 8 steps follows the 8-step run's learning rates.

@@ -8,8 +8,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from model_factories import SPACES
 
-from flower_train.schedule import build_optimizers, lr_at, multiplier, set_lr
+from flower_train.optim import build_optimizers, lr_at, multiplier, set_lr
 from flower_train.train_config import OptimConfig, OptimizerConfig, ScheduleConfig, train_preset
 
 PAPER = train_preset("flower").optim
@@ -80,12 +81,11 @@ def test_total_steps_none_follows_max_steps() -> None:
 
 
 def _debug_policy():
-    from flower_train.config import model_preset
+    from flower_train.model.config import model_preset
     from flower_train.model.flower import FlowerPolicy
 
     torch.manual_seed(0)
-    spaces = [{"name": "eef_delta", "dim": 7, "gripper": [6]}, {"name": "joint_pos", "dim": 8, "gripper": [7]}]
-    return FlowerPolicy(model_preset("debug"), spaces)
+    return FlowerPolicy(model_preset("debug"), SPACES[:2])
 
 
 def test_build_optimizers_groups_and_step0_lrs() -> None:

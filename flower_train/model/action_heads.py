@@ -19,16 +19,21 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+if TYPE_CHECKING:
+    from flower_data.action_spaces import ActionSpace
+
 
 @dataclass(frozen=True, kw_only=True)
 class ActionSpaceSpec:
-    """One action space as the model sees it (mirrors the soup index's action-space entry)."""
+    """One action space as the model sees it: the fields of a registry record
+    (`flower_data.action_spaces.ActionSpace`) that shape the heads. The model is built from the
+    soup's records, or from the dicts they were saved as (soup.json, an exported config.json)."""
 
     name: str
     """Registry tag, e.g. 'eef_delta'; names the heads in the state dict."""
@@ -47,18 +52,24 @@ class ActionSpaceSpec:
             raise ValueError(f"ActionSpaceSpec.gripper of {self.name!r} has indices outside [0, {self.dim}): {bad}")
 
     @classmethod
-    def coerce(cls, item: ActionSpaceSpec | Mapping[str, Any] | Any) -> ActionSpaceSpec:
-        """From a spec, a dict {name, dim, gripper}, or any object with those attributes."""
+    def coerce(cls, item: SpaceLike) -> ActionSpaceSpec:
+        """From a spec, a dict {name, dim, gripper}, or any object with those attributes (a registry record)."""
         if isinstance(item, cls):
             return item
-        get = item.get if isinstance(item, Mapping) else lambda k, default=None: getattr(item, k, default)
+        get: Callable[..., Any] = (
+            item.get if isinstance(item, Mapping) else lambda k, default=None: getattr(item, k, default)
+        )
         return cls(name=str(get("name")), dim=int(get("dim")), gripper=tuple(int(g) for g in get("gripper", ()) or ()))
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "dim": self.dim, "gripper": list(self.gripper)}
 
 
-def coerce_action_spaces(spaces: Sequence[Any]) -> tuple[ActionSpaceSpec, ...]:
+SpaceLike: TypeAlias = "ActionSpaceSpec | ActionSpace | Mapping[str, Any]"
+"""What the model accepts as an action space."""
+
+
+def coerce_action_spaces(spaces: Sequence[SpaceLike]) -> tuple[ActionSpaceSpec, ...]:
     """Validate an ordered action-space list: non-empty, unique names."""
     specs = tuple(ActionSpaceSpec.coerce(s) for s in spaces)
     if not specs:
@@ -111,6 +122,8 @@ class GlobalAdaLN(nn.Module):
 
 class ActionHeads(nn.Module):
     """Encoders, decoders, global AdaLN controllers (and proprio encoders) for each action space."""
+
+    space_dims: torch.Tensor
 
     def __init__(
         self, spaces: Sequence[ActionSpaceSpec], *, dim: int, global_signals: int, proprio_dim: int = 0
@@ -171,7 +184,8 @@ class ActionHeads(nn.Module):
         self, proprio_BP: torch.Tensor, mask_BP: torch.Tensor, space_B: torch.Tensor, dtype: torch.dtype
     ) -> torch.Tensor:
         """Proprio embedding [B, D]; zero rows for samples whose proprio mask is all False."""
-        if self.proprio is None:
+        proprio = self.proprio
+        if proprio is None:
             raise ValueError("this model was built with proprio_dim=0 and takes no proprio")
         if proprio_BP.shape[1] != self.proprio_dim:
             raise ValueError(f"batch['proprio'] has width {proprio_BP.shape[1]}, model expects {self.proprio_dim}")
@@ -180,4 +194,4 @@ class ActionHeads(nn.Module):
         out = p_BP.new_zeros(p_BP.shape[0], self.dim)
         # Samples without proprio get a sentinel index no space matches, so they stay zero.
         space_or_none = torch.where(has_B, space_B, torch.full_like(space_B, -1))
-        return route(space_or_none, len(self.spaces), lambda s, idx: self.proprio[self.spaces[s].name](p_BP[idx]), out)
+        return route(space_or_none, len(self.spaces), lambda s, idx: proprio[self.spaces[s].name](p_BP[idx]), out)

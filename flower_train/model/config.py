@@ -1,7 +1,5 @@
-"""Typed configuration of the FLOWER training stack.
-
-Sections are independent: the model section below owns every architecture knob and no optimiser
-knob (learning rates, weight decay, schedules live in the optimisation section, added separately).
+"""Typed configuration of the FLOWER model: every architecture knob and no optimiser knob
+(learning rates, weight decay and schedules are in flower_train/train_config.py).
 
 Model presets: `model_preset("flower")` is the paper's 947M model; `model_preset("debug")` is a tiny
 random Florence-2 and a 2-layer, 64-dim Flow Transformer that trains on CPU in seconds.
@@ -12,10 +10,6 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from typing import Any
-
-# ---------------------------------------------------------------------------------------------
-# Model
-# ---------------------------------------------------------------------------------------------
 
 VLM_ARCHS = ("florence2-large", "florence2-base", "florence2-tiny")
 PIXEL_NORMS = ("clip", "florence")

@@ -19,6 +19,7 @@ instead of masking.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -46,7 +47,7 @@ class SinusoidEmbedder(nn.Module):
 
     def forward(self, x_B: torch.Tensor) -> torch.Tensor:
         emb_BF = sinusoid(x_B, self.features, scale=self.scale, max_period=self.max_period)
-        return self.mlp(emb_BF.to(self.mlp[0].weight.dtype))
+        return self.mlp(emb_BF.to(cast(nn.Linear, self.mlp[0]).weight.dtype))
 
 
 def stateless_layer_norm(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:

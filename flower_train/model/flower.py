@@ -3,7 +3,7 @@
 Legend: B batch, H chunk length, A padded action width (Dmax), S context tokens, E Florence text
 width, D flow_dim, P padded proprio width.
 
-Batch keys consumed (the DESIGN.md batch contract; a plain dict):
+Batch keys consumed (the loader's batch, docs/streaming.md; a plain dict):
 
     images          {view: uint8 [B, 3, h, w]}   the views named in config.image_views
     prompt          list[str]                     "Agent Type: ..., Action Space: ..., Task: ..."
@@ -19,7 +19,8 @@ Trainer API:
 
     out = policy(batch, generator=g)        # train mode: {'loss': scalar, 'loss_per_sample': [B], 't': [B]}
     actions_BHA = policy.sample(batch, steps=4, generator=g)       # clamped to [-1, 1], 0 beyond dims
-    policy.parameter_groups("vlm", weight_decay) / ("flow", weight_decay)  # two AdamW optimisers
+    policy.named_flow_parameters(), policy.named_vlm_parameters()   # the two AdamW sides (flower_train/optim.py)
+    policy.no_weight_decay_names()                                  # exempt from the flow side's weight decay
     policy.save_pretrained(dir); FlowerPolicy.from_pretrained(dir)
     policy.unnormalize(actions_BHA, batch["dataset"])
 
@@ -42,8 +43,8 @@ from torch import nn
 from transformers import AutoTokenizer, Florence2Config, PreTrainedTokenizerBase
 
 from flower_data.normalize import unnormalize as unnormalize_array
-from flower_train.config import ModelConfig
-from flower_train.model.action_heads import ActionHeads, ActionSpaceSpec, GlobalAdaLN, coerce_action_spaces
+from flower_train.model.action_heads import ActionHeads, GlobalAdaLN, SpaceLike, coerce_action_spaces
+from flower_train.model.config import ModelConfig
 from flower_train.model.flow_transformer import FlowTransformer, LowRankAdaLN, SinusoidEmbedder, stateless_layer_norm
 from flower_train.model.rectified_flow import euler_sample, flow_loss, interpolate, loss_mask, sample_time
 from flower_train.model.vlm import FlorenceVLM, florence2_config, image_list, load_tokenizer, tokenize_prompts
@@ -83,7 +84,7 @@ def _coerce_statistics(statistics: Mapping[str, Any] | None) -> dict[str, Any]:
         act = entry.get("action") if isinstance(entry, dict) else None
         if not isinstance(act, dict) or not {"q01", "q99"} <= set(act):
             raise ValueError(f"statistics[{name!r}] needs an 'action' entry with 'q01' and 'q99'")
-        if len(act["q01"]) != len(act["q99"]) or len(act.get("mask", act["q01"])) != len(act["q01"]):
+        if len(act["q01"]) != len(act["q99"]) or len(act["mask"] if "mask" in act else act["q01"]) != len(act["q01"]):
             raise ValueError(f"statistics[{name!r}]['action']: q01, q99 and mask lengths differ")
     return stats
 
@@ -94,7 +95,7 @@ class FlowerPolicy(nn.Module):
     def __init__(
         self,
         config: ModelConfig,
-        action_spaces: Sequence[ActionSpaceSpec | Mapping[str, Any]],
+        action_spaces: Sequence[SpaceLike],
         statistics: Mapping[str, Any] | None = None,
         *,
         dataset_names: Sequence[str] | None = None,
@@ -111,7 +112,7 @@ class FlowerPolicy(nn.Module):
             raise ValueError(f"statistics name datasets {missing} that dataset_names lacks")
         self.tokenizer = tokenizer if tokenizer is not None else load_tokenizer(config.tokenizer or config.vlm_weights)
         self.vlm = vlm if vlm is not None else build_vlm(config)
-        vocab = self.vlm.florence_config.text_config.vocab_size
+        vocab = self.vlm.text_config.vocab_size
         if len(self.tokenizer) > vocab:
             raise ValueError(f"tokenizer has {len(self.tokenizer)} tokens but the VLM embeds only {vocab}")
 
@@ -302,17 +303,6 @@ class FlowerPolicy(nn.Module):
             if isinstance(mod, GlobalAdaLN | LowRankAdaLN | nn.Embedding):
                 names |= {f"{mod_name}.{n}" for n, _ in mod.named_parameters()}
         return names
-
-    def parameter_groups(self, part: str, weight_decay: float) -> list[dict[str, Any]]:
-        """AdamW groups for 'vlm' or 'flow': [{decayed params, weight_decay}, {the rest, 0.0}]."""
-        if part not in ("vlm", "flow"):
-            raise ValueError(f"part must be 'vlm' or 'flow', got {part!r}")
-        named = self.named_vlm_parameters() if part == "vlm" else self.named_flow_parameters()
-        skip = self.no_weight_decay_names()
-        decay, no_decay = [], []
-        for name, p in named:
-            (no_decay if name in skip else decay).append(p)
-        return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
     # ----------------------------------------------------------------------------- checkpoints
     def save_pretrained(self, directory: str | Path) -> Path:

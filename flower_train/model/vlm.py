@@ -18,7 +18,7 @@ puts <Flow> at different positions in pretraining and fine-tuning; here there is
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -38,7 +38,7 @@ PIXEL_STATS = {
 
 # Florence-2 architectures by name. The large values are microsoft/Florence-2-large's published
 # config (DaViT widths 256..2048, depths 1-1-9-1; BART-large text, 12+12 layers, vocab 51289).
-_VISION = {
+_VISION: dict[str, dict[str, Any]] = {
     "florence2-large": dict(
         depths=[1, 1, 9, 1], embed_dim=[256, 512, 1024, 2048], num_heads=[8, 16, 32, 64], num_groups=[8, 16, 32, 64]
     ),
@@ -54,7 +54,7 @@ _VISION = {
         drop_path_rate=0.0,
     ),
 }
-_TEXT = {
+_TEXT: dict[str, dict[str, int]] = {
     "florence2-large": dict(d_model=1024, layers=12, heads=16, ffn=4096, vocab=51289, positions=1024),
     "florence2-base": dict(d_model=768, layers=6, heads=12, ffn=3072, vocab=51289, positions=1024),
     "florence2-tiny": dict(d_model=32, layers=1, heads=2, ffn=64, vocab=512, positions=128),
@@ -131,12 +131,18 @@ class FlorenceVLM(nn.Module):
     Holds no decoder and no LM head: they are neither built nor kept in the state dict.
     """
 
+    vision_tower: Florence2VisionBackbone
+    projector: Florence2MultiModalProjector
+    text_encoder: BartEncoder
+    pixel_mean: torch.Tensor
+    pixel_std: torch.Tensor
+
     def __init__(
         self,
         florence_config: Florence2Config,
         *,
         pixel_norm: str = "clip",
-        parts: tuple[nn.Module, nn.Module, nn.Module] | None = None,
+        parts: tuple[Florence2VisionBackbone, Florence2MultiModalProjector, BartEncoder] | None = None,
     ) -> None:
         super().__init__()
         if pixel_norm not in PIXEL_STATS:
@@ -144,18 +150,23 @@ class FlorenceVLM(nn.Module):
         self.florence_config = florence_config
         if parts is None:
             parts = (
-                Florence2VisionBackbone(florence_config.vision_config),
+                Florence2VisionBackbone(cast(Florence2VisionConfig, florence_config.vision_config)),
                 Florence2MultiModalProjector(florence_config),
-                BartEncoder(florence_config.text_config),
+                BartEncoder(self.text_config),
             )
         self.vision_tower, self.projector, self.text_encoder = parts
-        self.width = florence_config.text_config.d_model
+        self.width = cast(int, self.text_config.d_model)
         mean, std = PIXEL_STATS[pixel_norm]
         # Non-persistent: normalisation is part of the config, not of the weights.
         self.register_buffer("pixel_mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         # Frozen, like the released model: a fixed learned-vocabulary-like query the encoder fills in.
         self.flow_token = nn.Parameter(self._init_flow_token(), requires_grad=False)
+
+    @property
+    def text_config(self) -> BartConfig:
+        """The BART text config (transformers types the sub-configs loosely)."""
+        return cast(BartConfig, self.florence_config.text_config)
 
     def _init_flow_token(self) -> torch.Tensor:
         table = self.text_encoder.embed_tokens.weight
@@ -181,7 +192,7 @@ class FlorenceVLM(nn.Module):
     def tokens_for_size(self, h: int, w: int) -> int:
         """Image tokens per view for an h×w image: 1 pooled + the final DaViT grid."""
         stride = 1
-        for s in self.florence_config.vision_config.patch_stride:
+        for s in cast(Florence2VisionConfig, self.florence_config.vision_config).patch_stride:
             stride *= s
         return 1 + (-(-h // stride)) * (-(-w // stride))
 
