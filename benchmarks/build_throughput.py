@@ -106,10 +106,10 @@ def bare_loop_2(frames: list[bytes]) -> float:
 def our_build(manifest_path: Path, out: Path, workers: int, twin: str) -> dict[str, Any]:
     """Wall seconds (steady state), start-up seconds, phases, task CPU seconds, worker processes and
     peak worker RSS (KiB) of a fresh build on a local Ray with ``workers`` CPUs."""
-    from flower_data.build import BuildOptions
-    from flower_data.build_driver import run_build
+    from flower_data.build.driver import run_build
+    from flower_data.build.plan import BuildOptions
+    from flower_data.build.ray_executor import RayExecutor, init_ray, shutdown_ray
     from flower_data.manifest import load_manifest
-    from flower_data.ray_build import RayExecutor, init_ray, shutdown_ray
 
     shutil.rmtree(out, ignore_errors=True)
     manifest = load_manifest(manifest_path)
@@ -122,7 +122,7 @@ def our_build(manifest_path: Path, out: Path, workers: int, twin: str) -> dict[s
 
         @ray.remote(num_cpus=1)
         def warm(path: str) -> int:
-            import flower_data.build  # noqa: F401
+            import flower_data.build.driver  # noqa: F401
             from flower_data.sources.rlds import import_tf
 
             import_tf()

@@ -2,7 +2,7 @@
 
 A manifest says everything about each embodiment in the soup (source, key mapping, robot type,
 action space, control rate, weight, named transform); code never special-cases a dataset. See
-docs/datasets.md and DESIGN.md ("Contract: the manifest").
+docs/adding_an_embodiment.md (the fields), docs/datasets.md and docs/contracts.md ("Manifest").
 
 Validation is in two layers:
 
@@ -37,6 +37,7 @@ from typing import Any
 import yaml
 
 from flower_data.action_spaces import ActionSpaceRegistry, space_from_manifest
+from flower_data.standardize import TRANSFORMS, resolve_options
 
 #: Canonical camera roles (Octo's convention); a manifest maps each to a source key.
 VIEWS: tuple[str, ...] = ("primary", "secondary", "wrist")
@@ -62,7 +63,7 @@ _SOURCE_KEYS = {"format", "path", "split", "options"}
 _NAME_RE = re.compile(r"[A-Za-z0-9_\-]+")
 #: A dataset name is a folder name; filesystems allow 255 bytes, shard names add to it.
 MAX_NAME = 128
-#: What the build writes at the soup root beside the dataset folders (``build.STATE_DIR``, the
+#: What the build writes at the soup root beside the dataset folders (``build.plan.STATE_DIR``, the
 #: report's ``plots/`` and ``report.md``, ``soup.SOUP_FILE``); compared case-insensitively.
 RESERVED_NAMES = frozenset({"_build", "plots", "report.md", "soup.json"})
 #: Bounds of the numbers a manifest takes. Weights: their ratio stays within float precision and
@@ -266,12 +267,6 @@ def interpolate(text: str, env: Mapping[str, str]) -> tuple[str, tuple[str, ...]
     return _VAR_RE.sub(sub, text), tuple(missing)
 
 
-def _known_transforms() -> set[str]:
-    from flower_data.standardize import TRANSFORMS
-
-    return set(TRANSFORMS)
-
-
 def _known_formats() -> set[str]:
     from flower_data.sources import READERS
 
@@ -369,10 +364,9 @@ def _parse_entry(raw: Any, i: int, file: str, env: Mapping[str, str], spaces: Ac
     transform = raw.get("standardize")
     if transform is not None:
         transform = _string(transform, where, "standardize")
-        known = _known_transforms()
-        if transform not in known:
+        if transform not in TRANSFORMS:
             raise ManifestError(
-                f"{where}: field 'standardize': unknown transform {_show(transform)}; known {sorted(known)}"
+                f"{where}: field 'standardize': unknown transform {_show(transform)}; known {sorted(TRANSFORMS)}"
             )
     images = raw["images"]
     if not isinstance(images, Mapping) or not images:
@@ -470,8 +464,6 @@ def load_manifest(
     # Finite: each weight is at most WEIGHT_RANGE[1].
     total = sum(p["weight"] for p in parsed)
     datasets = tuple(DatasetEntry(share=p["weight"] / total, **p) for p in parsed)
-    from flower_data.standardize import TRANSFORMS, resolve_options
-
     for d in datasets:
         try:
             resolve_options(d, TRANSFORMS[d.standardize] if d.standardize else None)

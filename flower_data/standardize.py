@@ -16,15 +16,19 @@ counts: ``missing_key``, ``wrong_shape``, ``wrong_dtype``, ``nan_action``, ``nan
 ``too_short``, ``bad_gripper``, ``bad_quaternion``, ``filtered:unsuccessful``,
 ``filtered:empty_instruction``. A bad manifest setting (an unknown option) is a plain ValueError.
 
-The source of truth for each rule is docs/datasets.md ("Transforms") and, for layouts,
-DATASETS.md; each transform's docstring says where its rule comes from.
+Each rule, and where it comes from, is in docs/datasets.md ("Transforms"); each transform's
+docstring names its upstream.
+
+Transforms see an entry through ``EntryFields``, the fields of ``manifest.DatasetEntry`` they read,
+so this module does not depend on the manifest; the manifest checks transform names and options
+against ``TRANSFORMS`` and ``resolve_options``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -32,7 +36,26 @@ from flower_data.episode import Episode, EpisodeError, ImageSeq, RawEpisode
 
 if TYPE_CHECKING:
     from flower_data.action_spaces import ActionSpace
-    from flower_data.manifest import DatasetEntry
+
+
+class EntryFields(Protocol):
+    """What a transform reads of a dataset's manifest entry (``manifest.DatasetEntry`` has all of it:
+    name, the transform's name and options, and the key mapping of images, proprio, language, action)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def standardize(self) -> str | None: ...
+    @property
+    def transform_options(self) -> Mapping[str, Any]: ...
+    @property
+    def images(self) -> Mapping[str, str]: ...
+    @property
+    def proprio(self) -> str | None: ...
+    @property
+    def language(self) -> str: ...
+    @property
+    def action(self) -> str: ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -51,14 +74,14 @@ class Option:
 class Transform:
     """A named transform: the function and what ``standardize`` checks after it."""
 
-    fn: Callable[[RawEpisode, DatasetEntry, Mapping[str, Any]], Episode]
+    fn: Callable[[RawEpisode, EntryFields, Mapping[str, Any]], Episode]
     """``fn(raw, entry, options) -> Episode``; options are already validated and defaulted."""
     binary_gripper: bool
     """True where the transform's gripper output must be exactly 0 or 1 (checked afterwards)."""
     options: Mapping[str, Option] = field(default_factory=dict)
     """Options it accepts besides the common ones (``proprio_extra``)."""
 
-    def __call__(self, raw: RawEpisode, entry: DatasetEntry) -> Episode:
+    def __call__(self, raw: RawEpisode, entry: EntryFields) -> Episode:
         return self.fn(raw, entry, resolve_options(entry, self))
 
 
@@ -70,7 +93,7 @@ COMMON_OPTIONS: dict[str, Option] = {
 }
 
 
-def resolve_options(entry: DatasetEntry, transform: Transform | None) -> dict[str, Any]:
+def resolve_options(entry: EntryFields, transform: Transform | None) -> dict[str, Any]:
     """The entry's ``transform_options`` checked against what the transform accepts, with defaults."""
     allowed = {**COMMON_OPTIONS, **(transform.options if transform else {})}
     given = dict(entry.transform_options or {})
@@ -170,7 +193,7 @@ def _keep(frames: ImageSeq, keep: slice) -> ImageSeq:
 
 def _episode(
     raw: RawEpisode,
-    entry: DatasetEntry,
+    entry: EntryFields,
     options: Mapping[str, Any],
     actions: np.ndarray,
     *,
@@ -273,12 +296,12 @@ def quat_to_rpy(q: np.ndarray, *, order: str = "xyzw") -> np.ndarray:
 # ---------------------------------------------------------------- the transforms
 
 
-def _plain(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> Episode:
+def _plain(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> Episode:
     """No math: ``entry.action`` as stored (also ``dobbe``: 7-D, layout undocumented, OpenVLA uses it as is)."""
     return _episode(raw, entry, options, _numeric(raw, entry.action), name=entry.standardize or "plain")
 
 
-def _bridge(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> Episode:
+def _bridge(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> Episode:
     """BridgeData V2 (OpenVLA ``bridge_orig_dataset_transform`` + ``relabel_bridge_actions``).
 
     Raw steps 0..T-1. Step 0 has an all-zero action and step T-1 has no next state, so the kept
@@ -301,7 +324,7 @@ def _bridge(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) ->
     return _episode(raw, entry, options, actions, keep=slice(1, raw.length - 1), name="bridge")
 
 
-def _fractal(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> Episode:
+def _fractal(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> Episode:
     """RT-1 / fractal (OpenVLA ``rt1_dataset_transform``): world_vector 3 + rotation_delta 3 +
     absolute gripper from the relative ``gripper_closedness_action`` (``rel2abs_gripper``)."""
     p = entry.action
@@ -340,7 +363,7 @@ def cmu_play_fusion_sources(selection: str) -> tuple[tuple[int, ...], ...]:
         raise ValueError(f"cmu_play_fusion: unknown selection {selection!r}; known {sorted(_CMU_SOURCES)}") from None
 
 
-def _cmu_play_fusion(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> Episode:
+def _cmu_play_fusion(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> Episode:
     """CMU Play Fusion, 9 raw dims; ``selection`` picks the 7 output dims (see ``_CMU_SOURCES``).
     The gripper is passed through (binary in the catalog; its open value is not documented)."""
     a = _numeric(raw, entry.action, dims=9)
@@ -355,7 +378,7 @@ def _cmu_play_fusion(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str,
     return _episode(raw, entry, options, actions, name="cmu_play_fusion")
 
 
-def _droid(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> Episode:
+def _droid(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> Episode:
     """DROID for FLOWER's joint soup: ``action_dict/joint_position`` 7 + (1 - ``action_dict/gripper_position``)
     (DROID's gripper is 1 = closed; the top-level ``action`` is mis-documented, so ``entry.action``
     'action' reads ``action_dict``). Kept only if ``/success/`` is in ``episode_metadata/file_path``
@@ -377,7 +400,7 @@ def _droid(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> 
     return _episode(raw, entry, options, np.concatenate([joints, grip], axis=1), language=language, name="droid")
 
 
-def _libero(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> Episode:
+def _libero(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> Episode:
     """LIBERO (OpenVLA ``libero_dataset_transform``): gripper = 1 - clip(g, 0, 1), raw -1 open / +1 close.
 
     Images: the ``*_no_noops`` RLDS releases were already rotated 180° when OpenVLA converted the
@@ -400,7 +423,7 @@ def _libero(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) ->
     return replace(ep, images=flipped)
 
 
-def _kitchen(raw: RawEpisode, entry: DatasetEntry, options: Mapping[str, Any]) -> Episode:
+def _kitchen(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> Episode:
     """FLOWER's real kitchen (zarr ``data/action`` (N, 8): normalised desired joints 7 + gripper):
     joints as stored, gripper = 1 if g > ``gripper_threshold`` else 0 (``gripper_open_above: false``
     flips it). The default 0.5 splits {0, 1}, {-1, 1} and continuous [0, 1] grippers alike."""
@@ -453,7 +476,7 @@ TRANSFORMS: dict[str, Transform] = {
 }
 
 
-def standardize(raw: RawEpisode, entry: DatasetEntry, space: ActionSpace) -> Episode:
+def standardize(raw: RawEpisode, entry: EntryFields, space: ActionSpace) -> Episode:
     """Apply the entry's transform (or the plain key mapping) and check the result against ``space``."""
     if entry.standardize is None:
         transform = None
@@ -471,7 +494,7 @@ def standardize(raw: RawEpisode, entry: DatasetEntry, space: ActionSpace) -> Epi
     return ep
 
 
-def _check(raw: RawEpisode, entry: DatasetEntry, space: ActionSpace, ep: Episode, *, binary_gripper: bool) -> None:
+def _check(raw: RawEpisode, entry: EntryFields, space: ActionSpace, ep: Episode, *, binary_gripper: bool) -> None:
     a = ep.actions
     key = entry.action
     if a.ndim != 2 or a.shape[1] != space.dim:

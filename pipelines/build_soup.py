@@ -24,10 +24,12 @@ import sys
 import time
 from pathlib import Path
 
-from flower_data.build import BuildError, BuildOptions, Executor
-from flower_data.build_driver import inspect_output, run_build
+from flower_data.build.driver import run_build
+from flower_data.build.executors import Executor
+from flower_data.build.output import inspect_output
+from flower_data.build.plan import BuildError, BuildOptions
+from flower_data.build.ray_executor import RayResourceError, resolve_address
 from flower_data.manifest import ManifestError, check_sources, load_manifest
-from flower_data.ray_build import RayResourceError, resolve_address
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -98,7 +100,7 @@ def os_error_line(e: OSError, output: str) -> str:
 
 def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> int:
     """Run the build; returns the exit status. ``executor`` replaces Ray (tests run in-process with
-    ``build.LocalExecutor``; the Ray options are then not used)."""
+    ``executors.LocalExecutor``; the Ray options are then not used)."""
     args = parse_args(argv)
     t0 = time.perf_counter()
     try:
@@ -131,7 +133,7 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
     started = False
     try:
         if executor is None:
-            from flower_data.ray_build import RayExecutor, check_resources, init_ray
+            from flower_data.build.ray_executor import RayExecutor, check_resources, init_ray
 
             started = True
             init_ray(args.address, num_cpus=args.num_cpus)
@@ -153,7 +155,7 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
         raise
     finally:
         if started:
-            from flower_data.ray_build import shutdown_ray
+            from flower_data.build.ray_executor import shutdown_ray
 
             shutdown_ray()
     print(f"build_soup: done in {time.perf_counter() - t0:.1f} s")

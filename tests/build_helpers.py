@@ -2,7 +2,7 @@
 
 ``FakeSource`` is registered as format ``fake`` (monkeypatched into READERS, so only in-process
 executors see it); its episodes live in ``FAKE_DATA[path]``. The references below re-implement the
-documented math (DATASETS.md "End of an episode", normalisation) without calling flower_data.
+documented math (the padding rule of docs/build_soup.md, normalisation) without calling flower_data.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 from PIL import Image
 
 from flower_data.episode import RawEpisode, ReadSlice, Skip
-from flower_data.sources._common import StepSpec
+from flower_data.sources.checks import StepSpec
 
 #: Size of every fake frame (the size FakeSource declares).
 FRAME_H, FRAME_W = 24, 32

@@ -12,9 +12,11 @@ import pytest
 from build_helpers import FAKE_DATA, FakeSource, fake_soup, ref_chunks, ref_normalize, tree_digest
 from PIL import Image
 
-from flower_data.build import BuildError, BuildOptions, LocalExecutor, in_order, sample_order
-from flower_data.build_driver import run_build
-from flower_data.build_frames import jpeg_size
+from flower_data.build.driver import run_build
+from flower_data.build.executors import LocalExecutor, in_order
+from flower_data.build.frames import jpeg_size
+from flower_data.build.plan import BuildError, BuildOptions
+from flower_data.build.write_pass import sample_order
 from flower_data.manifest import load_manifest
 from flower_data.shards import read_shard
 from flower_data.soup import load_soup

@@ -26,11 +26,12 @@ from typing import Any
 import pytest
 from build_helpers import FakeSource, fake_soup, tree_digest
 
-import flower_data.build as build_mod
-import flower_data.ray_build as ray_build
+import flower_data.build.ray_executor as ray_executor
+import flower_data.build.write_pass as write_pass
 from flower_data import synth
-from flower_data.build import BuildContext, BuildError, BuildOptions, LocalExecutor
-from flower_data.build_driver import BuildResult, run_build
+from flower_data.build.driver import BuildResult, run_build
+from flower_data.build.executors import LocalExecutor
+from flower_data.build.plan import BuildContext, BuildError, BuildOptions
 from flower_data.manifest import load_manifest
 from flower_data.sources import READERS
 
@@ -243,7 +244,7 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temp(
     def full(*args: Any, **kwargs: Any) -> Any:
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(build_mod, "write_shard", full)
+    monkeypatch.setattr(write_pass, "write_shard", full)
     rc, lines, err = main(soup_src, out, capsys=capsys)
     assert rc == 2 and "Traceback" not in err
     assert lines == [f"build_soup: error: cannot write {out}: [Errno 28] No space left on device"]
@@ -292,7 +293,7 @@ def test_resources_on_which_no_task_could_start_are_refused_before_ray(
     argv: list[str],
     message: str,
 ) -> None:
-    monkeypatch.setattr(ray_build, "init_ray", _NoRay.init_ray)
+    monkeypatch.setattr(ray_executor, "init_ray", _NoRay.init_ray)
     monkeypatch.setattr(build_soup, "run_build", _NoRay.run_build)
     args = ["--manifest", str(soup_src / "fake.yaml"), "--output", str(soup_src / "soup"), "--address", "local", *argv]
     capsys.readouterr()
@@ -312,8 +313,8 @@ def test_a_cluster_without_a_node_that_fits_a_task_is_refused(
         {"Alive": False, "Resources": {"CPU": 16.0, "memory": float(64 << 30)}},  # dead: does not count
     ]
     monkeypatch.setattr(ray, "nodes", lambda: nodes)
-    monkeypatch.setattr(ray_build, "init_ray", lambda *a, **k: "connected")
-    monkeypatch.setattr(ray_build, "shutdown_ray", lambda: None)
+    monkeypatch.setattr(ray_executor, "init_ray", lambda *a, **k: "connected")
+    monkeypatch.setattr(ray_executor, "shutdown_ray", lambda: None)
     monkeypatch.setattr(build_soup, "run_build", _NoRay.run_build)
     base = ["--manifest", str(soup_src / "fake.yaml"), "--output", str(soup_src / "soup"), "--address", "10.0.0.1:6379"]
     for extra, need in (
@@ -326,7 +327,7 @@ def test_a_cluster_without_a_node_that_fits_a_task_is_refused(
             f"build_soup: error: no node of the Ray has the {need} a task asks for (--cpus-per-task, "
             "--memory-per-task; the largest node has 2 CPUs, 8192 MiB, 1 node(s)): every task would wait forever"
         ]
-    ray_build.check_resources(2.0, 4 << 30)  # one that fits passes
+    ray_executor.check_resources(2.0, 4 << 30)  # one that fits passes
 
 
 # ---------------------------------------------------------------- a killed driver's local Ray

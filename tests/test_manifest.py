@@ -388,7 +388,7 @@ def test_bad_names_are_refused(tmp_path, doc, needles):
 
 
 def test_reserved_names_cover_what_the_build_writes_at_the_soup_root():
-    from flower_data.build import STATE_DIR
+    from flower_data.build.plan import STATE_DIR
     from flower_data.manifest import RESERVED_NAMES
     from flower_data.soup import SOUP_FILE
 

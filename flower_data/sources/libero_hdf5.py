@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
-from flower_data.sources._common import (
+from flower_data.sources.checks import (
     StepSpec,
     check_episode,
     check_errors_arg,

@@ -35,7 +35,7 @@ number is known from the split's shard lengths). A slice that starts later in th
 from its own byte offset, found from the earlier records' lengths alone: a damaged payload before
 it costs it nothing (that record's own slice reports it); a cut or a damaged length does.
 Options: ``verify_images`` (bool, default True) decodes every frame cheaply to check it (see
-``_common.check_frames``).
+``checks.check_frames``).
 
 TensorFlow runs on CPU only: GPUs are hidden from it before its first op.
 """
@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
-from flower_data.sources._common import (
+from flower_data.sources.checks import (
     StepSpec,
     check_episode,
     check_errors_arg,

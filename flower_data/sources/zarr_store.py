@@ -15,7 +15,7 @@ Metadata: ``language`` (str), ``episode`` (index in the store).
 
 Arrays whose name starts with ``image`` (or that are 4-D) are images: uint8 with 3 channels is
 required. Other arrays must be numeric. A zero-length episode, NaN/inf values, an array too short
-for an episode's range and an unreadable chunk are per-episode problems (see ``_common``).
+for an episode's range and an unreadable chunk are per-episode problems (see ``checks``).
 
 A chunk file missing from the store is read by zarr as the array's fill value (zeros, black
 frames), so each read checks that the chunks of its rows exist in the arrays it reads, and an
@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
-from flower_data.sources._common import (
+from flower_data.sources.checks import (
     StepSpec,
     check_episode,
     check_errors_arg,

@@ -1,39 +1,27 @@
 """Feature specs of the real RLDS releases the synthetic twins copy (``flower_data.synth``).
 
 Each spec follows the release's ``features.json`` / TFDS catalog entry: flattened keys, per-step
-shapes, dtypes, image sizes and encodings. Values come from ``flower_data.synth.values``.
+shapes, dtypes, image sizes and encodings, as the readers' ``StepSpec`` (the RLDS reader reads the
+same specs back from the twin's features.json). Values come from ``flower_data.synth.values``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+
+from flower_data.sources.checks import StepSpec
 
 
-@dataclass(frozen=True, kw_only=True)
-class FieldSpec:
-    """One feature: a tensor (scalar when ``shape == ()``), an encoded image, or text."""
-
-    kind: Literal["tensor", "image", "text"]
-    """What the field holds."""
-    shape: tuple[int, ...] = ()
-    """Per-step (or per-episode) shape; images (H, W, 3)."""
-    dtype: str = "float32"
-    """NumPy dtype name (``uint8`` for images, ``str`` for text)."""
-    encoding: str | None = None
-    """Image encoding, ``jpeg`` or ``png``."""
+def T(*shape: int, dtype: str = "float32") -> StepSpec:
+    return StepSpec(kind="tensor", shape=tuple(shape), dtype=dtype)
 
 
-def T(*shape: int, dtype: str = "float32") -> FieldSpec:
-    return FieldSpec(kind="tensor", shape=tuple(shape), dtype=dtype)
+def IMG(h: int, w: int, encoding: str = "jpeg") -> StepSpec:
+    return StepSpec(kind="image", shape=(h, w, 3), dtype="uint8", encoding=encoding)
 
 
-def IMG(h: int, w: int, encoding: str = "jpeg") -> FieldSpec:
-    return FieldSpec(kind="image", shape=(h, w, 3), dtype="uint8", encoding=encoding)
-
-
-TEXT = FieldSpec(kind="text", dtype="str")
+TEXT = StepSpec(kind="text", dtype="str")
 BOOL = T(dtype="bool")
 F32 = T()
 
@@ -46,9 +34,9 @@ class RldsSpec:
     """TFDS name (folder name)."""
     version: str
     """TFDS version (sub-folder)."""
-    steps: Mapping[str, FieldSpec]
+    steps: Mapping[str, StepSpec]
     """Flattened step features (``observation/state``)."""
-    episode: Mapping[str, FieldSpec]
+    episode: Mapping[str, StepSpec]
     """Flattened episode-level features (``episode_metadata/file_path``)."""
 
 

@@ -42,7 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from flower_data.synth.specs import RLDS_SPECS, FieldSpec, RldsSpec
+from flower_data.sources.checks import StepSpec
+from flower_data.synth.specs import RLDS_SPECS, RldsSpec
 from flower_data.synth.values import kitchen_episode, libero_hdf5_episode, rlds_episode
 
 __all__ = [
@@ -51,7 +52,6 @@ __all__ = [
     "LIBERO_HDF5",
     "LIBERO_HDF5_TASK",
     "RLDS_SPECS",
-    "FieldSpec",
     "RldsSpec",
     "TwinEpisode",
     "episode_lengths",
@@ -138,7 +138,7 @@ def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
     return nested
 
 
-def _tfds_feature(spec: FieldSpec) -> Any:
+def _tfds_feature(spec: StepSpec) -> Any:
     import tensorflow_datasets as tfds
 
     f = tfds.features

@@ -15,21 +15,38 @@ from __future__ import annotations
 import os
 import textwrap
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from flower_data.build import HIST_EDGES
+from flower_data.build.plan import BuildOptions
+from flower_data.build.write_pass import HIST_EDGES
 from flower_data.shards import read_shard
 from flower_data.soup import SoupIndex
 
-if TYPE_CHECKING:
-    from flower_data.build import BuildOptions
-    from flower_data.build_driver import DatasetReport
-
 #: Samples per dataset on the contact sheet.
 SHEET_SAMPLES = 4
+
+
+@dataclass(frozen=True, kw_only=True)
+class DatasetReport:
+    """What the report says about one dataset (timings included; never written into soup.json)."""
+
+    name: str
+    """Manifest name."""
+    tasks: int
+    """Tasks planned."""
+    planned_episodes: int
+    """Episodes the plan covered."""
+    skips: tuple[str, ...]
+    """Skip messages, in plan order."""
+    hist: np.ndarray
+    """int64 [D, bins]: normalised first action of every sample (bins ``write_pass.HIST_EDGES``)."""
+    seconds: float
+    """Task time of both passes, summed over tasks."""
+    reused_shards: int
+    """Shards kept from an earlier run (resume)."""
 
 
 def _mb(n: int) -> str:
@@ -124,7 +141,7 @@ def plot_action_hist(path: Path, dataset: str, hist: np.ndarray, dim_names: Sequ
             ax.axis("off")
             continue
         # One filled step artist per dim (not 40 bar patches) and fixed margins (not tight_layout):
-        # the same picture in half the time (0.19-0.25 vs 0.48 s for 7 dims, measured).
+        # the same picture in about half the time.
         ax.stairs(hist[i], HIST_EDGES, fill=True, color="tab:blue")
         ax.set_title(dim_names[i] if i < len(dim_names) else f"a{i}", fontsize=9)
         ax.set_xlim(-1.05, 1.05)

@@ -1,6 +1,8 @@
 """Checks every reader applies to an episode before yielding it, and the raise-or-skip plumbing.
 
+    StepSpec                     what one flattened field must be (kind, per-step shape, dtype, encoding)
     check_episode(steps, specs)  ──► EpisodeError(reason, field) on the first problem found
+    guarded, check_keys, check_errors_arg, check_options, episode_ranges, flatten   shared plumbing
 
 Reasons (``Skip.reason`` / ``EpisodeError.reason``), counted per reason in the build report:
 
@@ -31,12 +33,14 @@ Kind = Literal["tensor", "image", "text"]
 
 @dataclass(frozen=True, kw_only=True)
 class StepSpec:
-    """What a reader expects of one flattened step field."""
+    """What a reader expects of one flattened field, per step (or per episode, for episode fields).
+    The synthetic twins are written from the same specs (``flower_data.synth.specs``)."""
 
     kind: Kind
-    """``tensor`` (numeric array), ``image`` (encoded bytes or uint8 pixels) or ``text``."""
+    """``tensor`` (numeric array; a scalar when ``shape == ()``), ``image`` (encoded bytes or uint8
+    pixels) or ``text``."""
     shape: tuple[int, ...] = ()
-    """Per-step shape; for images (H, W, 3)."""
+    """Per-step (or per-episode) shape; for images (H, W, 3)."""
     dtype: str = ""
     """NumPy dtype name; empty = any numeric dtype (formats without a declared schema)."""
     encoding: str | None = None

@@ -1,6 +1,6 @@
 """The thin Ray layer of the soup build: connect to (or start) Ray and run a pass's tasks on it.
 
-Ray is imported here and in ``pipelines/`` only. Tasks are ``flower_data.build`` functions run as
+Ray is imported here and in ``pipelines/`` only. Tasks are the build's pass functions run as
 Ray tasks with ``max_retries`` (a worker killed mid-task is retried; tasks are idempotent and write
 atomically) and ``retry_exceptions=False`` (an application error fails the job at once, with the
 task's message). The shared BuildContext is put in the object store once per pass.
@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # imported lazily: the watchdog process imports this module with the standard library only
-    from flower_data.build import BuildContext
+    from flower_data.build.plan import BuildContext
 
 #: Name prefix of the Ray tasks (the worker's process title while running one is ``ray::<name>``).
 TASK_PREFIX = "flower_build"
@@ -106,9 +106,9 @@ def _start_watchdog(temp_dir: str) -> None:
     """Start the process that kills the local Ray of ``temp_dir`` once this driver is gone."""
     global _watchdog_proc
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])  # the folder that holds flower_data/
     env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-    code = "from flower_data.ray_build import _watchdog; _watchdog()"
+    code = "from flower_data.build.ray_executor import _watchdog; _watchdog()"
     # Its own session: a Ctrl-C at the terminal does not kill it before it has done its work.
     _watchdog_proc = subprocess.Popen(
         [sys.executable, "-c", code, temp_dir, str(os.getpid()), str(os.getsid(0))],

@@ -1,81 +1,47 @@
-"""The driver of the soup build: the stages of ``flower_data.build`` in order, on any Executor.
+"""The driver of the soup build: the stages in order on any Executor, then the outputs.
 
     plan ──► statistics pass ──► skip policy ──► shard assignment ──► write pass ──► skip policy ──► outputs
-    (driver)  (tasks, merged in     (driver)        (driver)           (tasks)       (again: the write
-               plan order;                                             (frames)       pass's own skips)
-               no pixels)
 
-Outputs under ``options.output``: ``soup.json``, ``<dataset>/*.tar``,
-``<dataset>/dataset_statistics.json``, ``report.md``, ``plots/*.png`` and ``_build/`` (per-task
-statistics parts and completion records, which make a rerun resume, and per dataset the shard
-names the build wrote or planned, ``_build/shards/<dataset>.json``). Shards, records and
-soup.json are pure functions of the inputs; report.md alone carries timings.
-
-The build deletes only what it wrote: shards its records or shard list name, and temporary files
-of its own writers. An output folder that holds anything else where the build writes (or, if it is
-not an earlier build, anything at all) is refused before any work (``inspect_output``), unless
-``allow_foreign_files``: then those files are left untouched, and one the build would overwrite
-still fails the build.
+``run_build`` plans (``plan``), runs the statistics pass (``stats_pass``) and merges its parts per
+dataset in plan order (``tally``), applies the skip policy, assigns shard ranges and runs the write
+pass (``write_pass``), applies the skip policy again, then writes soup.json, each dataset's
+``dataset_statistics.json`` and the report (``report``), and removes only stale and temporary files
+of its own (``output``).
 """
 
 from __future__ import annotations
 
 import os
-import re
 import resource
 import threading
 import time
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from flower_data.build import (
-    HIST_EDGES,
-    STATE_DIR,
-    BuildContext,
-    BuildError,
-    BuildOptions,
-    BuildTask,
-    DatasetStats,
-    Executor,
-    WritePlan,
-    _read_json,
-    assign_shards,
+from flower_data.build.executors import Executor, in_order
+from flower_data.build.output import (
+    STATS_FILE,
     atomic_write_json,
-    check_skips,
-    in_order,
-    plan_tasks,
-    stats_task,
-    write_task,
+    clash_message,
+    inspect_output,
+    ledger_path,
+    remove_stale,
+    remove_temps,
 )
+from flower_data.build.plan import STATE_DIR, BuildContext, BuildError, BuildOptions, BuildTask, plan_tasks
+from flower_data.build.report import DatasetReport, write_report
+from flower_data.build.stats_pass import stats_task
+from flower_data.build.tally import DatasetTally, check_skips
+from flower_data.build.write_pass import HIST_EDGES, WritePlan, assign_shards, write_task
 from flower_data.chunking import PADDING_RULE
 from flower_data.manifest import Manifest
 from flower_data.shards import ShardInfo
 from flower_data.soup import SoupDataset, SoupIndex, write_soup
 from flower_data.stats import DatasetStatistics
-
-
-@dataclass(frozen=True, kw_only=True)
-class DatasetReport:
-    """What the report says about one dataset (timings included; never written into soup.json)."""
-
-    name: str
-    """Manifest name."""
-    tasks: int
-    """Tasks planned."""
-    planned_episodes: int
-    """Episodes the plan covered."""
-    skips: tuple[str, ...]
-    """Skip messages, in plan order."""
-    hist: np.ndarray
-    """int64 [D, bins]: normalised first action of every sample (bins ``build.HIST_EDGES``)."""
-    seconds: float
-    """Task time of both passes, summed over tasks."""
-    reused_shards: int
-    """Shards kept from an earlier run (resume)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,154 +98,6 @@ def timed_write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
     return _timed(write_task)(ctx, plan)
 
 
-#: Under the state dir: per dataset, the shard names the build wrote or planned in ``<dataset>/``.
-#: Written before the write pass (so a rerun after a crash still knows every shard it may have
-#: written) and rewritten to the kept shards at the end.
-SHARD_LEDGER = "shards"
-#: The per-dataset statistics file the build writes next to its shards.
-STATS_FILE = "dataset_statistics.json"
-#: Top-level files the build writes.
-TOP_FILES = ("soup.json", "report.md")
-#: Report plots (``report.py``) and their temporary files (``.<stem>.<pid>.tmp.png``).
-_PLOT = re.compile(r"(actions_.+|contact_sheet)\.png|\.(actions_.+|contact_sheet)\.\d+\.tmp\.png")
-#: Temporary files of ``atomic_write_json`` (``.<name>.<pid>.tmp``), the only writer in the state dir.
-_STATE_TEMP = re.compile(r"\..+\.json\.\d+\.tmp")
-
-
-def ledger_path(output: Path, dataset: str) -> Path:
-    return output / STATE_DIR / SHARD_LEDGER / f"{dataset}.json"
-
-
-def _temp_of(name: str, targets: Collection[str]) -> bool:
-    """``name`` is a temporary file of the build's atomic writers for one of ``targets``
-    (``.<target>.<pid>[.<random>].tmp``: write_shard, write_soup, atomic_write_json, the report)."""
-    if not (name.startswith(".") and name.endswith(".tmp")):
-        return False
-    return any(name[i] == "." and name[1:i] in targets for i in range(2, len(name) - 4))
-
-
-def _owned_shards(output: Path, dataset: str) -> frozenset[str]:
-    """Shard names (``<dataset>/<file>.tar``) the build's shard list and completion records say it wrote."""
-    names: set[str] = set()
-    ledger = _read_json(ledger_path(output, dataset))
-    if isinstance(ledger, dict) and isinstance(ledger.get("shards"), list):
-        names.update(n for n in ledger["shards"] if isinstance(n, str))
-    for path in sorted((output / STATE_DIR / "done" / dataset).glob("*.json")):
-        rec = _read_json(path)
-        if isinstance(rec, dict) and isinstance(rec.get("shards"), list):
-            names.update(s["name"] for s in rec["shards"] if isinstance(s, dict) and isinstance(s.get("name"), str))
-    # Plain tar names directly in the dataset's folder only: nothing makes the build delete elsewhere.
-    prefix = f"{dataset}/"
-    return frozenset(n for n in names if n.startswith(prefix) and "/" not in n[len(prefix) :] and n.endswith(".tar"))
-
-
-@dataclass(frozen=True, kw_only=True)
-class OutputState:
-    """What the output folder held before the build (``inspect_output``)."""
-
-    earlier_build: bool
-    """It holds an earlier build (its state dir has statistics parts or completion records)."""
-    owned: Mapping[str, frozenset[str]]
-    """Dataset -> shard names an earlier run wrote or planned there: the only tars a rerun may remove."""
-    foreign: frozenset[Path]
-    """Files (and folders) the build did not write, in the places it writes: never removed nor overwritten."""
-
-
-def inspect_output(output: Path, datasets: Sequence[str], *, allow_foreign: bool) -> OutputState:
-    """Sort what ``output`` holds into the build's own files and foreign ones; refuse foreign ones
-    unless ``allow_foreign``, and always refuse one at a path the build writes (it would be overwritten).
-
-    Places the build writes: ``soup.json``, ``report.md``, ``plots/``, ``_build/`` and each
-    ``<dataset>/``. In an earlier build, what the build writes there is its own (shards only where
-    its records or shard list name them); a folder that is not an earlier build has nothing of it."""
-    if output.exists() and not output.is_dir():
-        raise BuildError(f"output {output}: exists and is not a folder")
-    if not output.is_dir():
-        return OutputState(earlier_build=False, owned={n: frozenset() for n in datasets}, foreign=frozenset())
-    state = output / STATE_DIR
-    earlier = (state / "stats").is_dir() or (state / "done").is_dir()
-    owned = {n: _owned_shards(output, n) if earlier else frozenset() for n in datasets}
-    foreign: list[Path] = []
-    for p in sorted(output.iterdir()):
-        if p.name == STATE_DIR and p.is_dir():
-            if not earlier:
-                foreign.extend(x for x in sorted(p.rglob("*")) if not x.is_dir())
-        elif p.name == "plots" and p.is_dir():
-            foreign.extend(x for x in sorted(p.iterdir()) if not (earlier and x.is_file() and _PLOT.fullmatch(x.name)))
-        elif p.name in datasets and p.is_dir():
-            targets = {s.split("/", 1)[1] for s in owned[p.name]} | {STATS_FILE}
-            foreign.extend(
-                x
-                for x in sorted(p.iterdir())
-                if not (earlier and x.is_file() and (x.name in targets or _temp_of(x.name, targets)))
-            )
-        elif p.name in TOP_FILES or _temp_of(p.name, TOP_FILES):
-            if not (earlier and p.is_file()):
-                foreign.append(p)
-        elif not earlier or p.name in (STATE_DIR, "plots", *datasets):  # (the last: a file where a folder goes)
-            foreign.append(p)
-    if foreign and not allow_foreign:
-        shown = ", ".join(str(p) for p in foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
-        what = "holds files this build did not write" if earlier else "is not empty and not an earlier build"
-        raise BuildError(
-            f"output {output}: {what}: {shown}; build into a new or empty folder, or pass "
-            "--allow-foreign-files to build beside them (they are left untouched)"
-        )
-    writes = {output / f for f in TOP_FILES} | {output / "plots" / "contact_sheet.png"}
-    folders = {output / STATE_DIR, output / "plots"}
-    for n in datasets:
-        writes |= {output / "plots" / f"actions_{n}.png", output / n / STATS_FILE, ledger_path(output, n)}
-        folders.add(output / n)
-    for p in foreign:
-        if p in writes or (p in folders and not p.is_dir()):
-            raise BuildError(_clash(output, p))
-    return OutputState(earlier_build=earlier, owned=owned, foreign=frozenset(foreign))
-
-
-def _clash(output: Path, path: Path) -> str:
-    return (
-        f"output {output}: {path} was not written by this build and is where the build writes; "
-        "move it away (foreign files are never overwritten, --allow-foreign-files or not)"
-    )
-
-
-def remove_stale(
-    output: Path, dataset: str, keep: Collection[str], owned: Collection[str], foreign: Collection[Path] = ()
-) -> list[str]:
-    """Delete the tars of ``dataset`` the build wrote (``owned``) that are not in ``keep`` (an earlier
-    build with other options) and temporary files of its killed writers; nothing in ``foreign``, nothing
-    else. Runs after every task has finished, so no writer is still using them."""
-    removed: list[str] = []
-    folder = output / dataset
-    if not folder.is_dir():
-        return removed
-    prefix = f"{dataset}/"
-    mine = {s[len(prefix) :] for s in owned if s.startswith(prefix)}
-    kept = {s[len(prefix) :] for s in keep if s.startswith(prefix)}
-    targets = mine | kept | {STATS_FILE}
-    for p in sorted(folder.iterdir()):
-        if p in foreign or not p.is_file():
-            continue
-        if (p.name in mine and p.name not in kept) or _temp_of(p.name, targets):
-            p.unlink()
-            removed.append(prefix + p.name)
-    return removed
-
-
-def remove_temps(output: Path, foreign: Collection[Path] = ()) -> list[Path]:
-    """Delete temporary files the build's writers left outside the dataset folders (a worker killed,
-    a full disk): in the state dir, of ``soup.json`` and ``report.md``, of the plots. Nothing in ``foreign``."""
-    found = [p for p in (output / STATE_DIR).rglob(".*.tmp") if _STATE_TEMP.fullmatch(p.name)]
-    found += [p for p in output.glob(".*.tmp") if _temp_of(p.name, TOP_FILES)]
-    found += [p for p in (output / "plots").glob(".*.tmp.png") if _PLOT.fullmatch(p.name)]
-    removed = []
-    for p in sorted(found):
-        if p not in foreign and p.is_file():
-            p.unlink()
-            removed.append(p)
-    return removed
-
-
 def _import_plotting() -> None:
     import matplotlib
 
@@ -291,10 +109,8 @@ def run_build(
     manifest: Manifest, options: BuildOptions, executor: Executor, *, log: Callable[[str], None] = print
 ) -> BuildResult:
     """Build the soup of ``manifest`` into ``options.output``; resumes from what is there."""
-    from flower_data.report import write_report
-
     t_start = time.perf_counter()
-    # The report's plots need matplotlib (0.5 s to import, measured): import it while the driver
+    # The report's plots need matplotlib (about 0.5 s to import): import it while the driver
     # only waits for the passes' tasks, not after them, where it would add to the build's time.
     plotting = threading.Thread(target=_import_plotting, name="import-matplotlib", daemon=True)
     plotting.start()
@@ -319,7 +135,7 @@ def run_build(
             raise BuildError(f"dataset {n!r}: the source {manifest.dataset(n).source.path!r} has no episodes")
 
     seconds = dict.fromkeys(names, 0.0)
-    merged = {n: DatasetStats(dataset=n) for n in names}
+    merged = {n: DatasetTally(dataset=n) for n in names}
     peak_rss = 0
     cpu = 0.0
     pids: set[int] = set()
@@ -342,7 +158,7 @@ def run_build(
     for n in names:
         clash = sorted(p for p in (out / s for s in planned[n]) if p in found.foreign)
         if clash:
-            raise BuildError(_clash(out, clash[0]))
+            raise BuildError(clash_message(out, clash[0]))
         atomic_write_json(ledger_path(out, n), {"dataset": n, "shards": sorted(found.owned[n] | planned[n])})
     records: dict[int, dict[str, Any]] = {}
     phases["statistics"] = time.perf_counter() - t_start - sum(phases.values())
@@ -383,7 +199,7 @@ def run_build(
         if removed:
             log(f"  {n}: removed {len(removed)} stale file(s) from an earlier build")
         atomic_write_json(ledger_path(out, n), {"dataset": n, "shards": sorted(keep)})
-        atomic_write_json(out / n / "dataset_statistics.json", statistics.to_openvla_dict(n), indent=2)
+        atomic_write_json(out / n / STATS_FILE, statistics.to_openvla_dict(n), indent=2)
         soup_datasets.append(
             SoupDataset(
                 name=n,

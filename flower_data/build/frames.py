@@ -1,6 +1,6 @@
 """The write pass's frame handling: every frame decoded, checked and re-encoded once.
 
-The statistics pass reads no pixels (``flower_data.build``), so this is where a frame is looked at:
+The statistics pass reads no pixels (``stats_pass``), so this is where a frame is looked at:
 ``encode_frames`` resizes and JPEG-encodes every frame of an episode (``images.resize_encode``) and
 raises ``EpisodeError`` (``undecodable_image``, naming the field and the step) for the first frame
 that does not decode or whose size is not the one the source declares (``declared_frame_sizes``:
@@ -41,8 +41,8 @@ def _frame_size(frame: bytes | np.ndarray) -> tuple[int, int] | None:
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
     """(height, width) from a JPEG's first SOF marker, None if ``data`` is not a JPEG or has none.
-    Reads only the marker segments before the first frame header (a few hundred bytes): PIL's
-    ``Image.open`` gives the same for about 20x the cost (0.9 vs 21 us per 256x256 frame, measured)."""
+    Reads only the marker segments before the first frame header (a few hundred bytes), a small
+    fraction of what PIL's ``Image.open`` costs for the same answer."""
     if data[:2] != b"\xff\xd8":
         return None
     i, n = 2, len(data)

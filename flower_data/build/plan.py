@@ -1,0 +1,111 @@
+"""What a build is asked to do: the user's options, the tasks of the plan, and what every task shares.
+
+    plan_tasks      manifest ──► BuildTask per ReadSlice (one source file / episode range each)
+
+Everything a task writes is a pure function of its inputs (skips included: each is decided by the
+input data alone): the shard bytes, the shard names (the driver assigns each task its range of shard
+indices before the write pass) and the records, which carry no timestamps. Timings live only in
+report.md. A task's inputs are fingerprinted (``digest``), with ``BUILD_FORMAT`` among them, so a
+rerun reuses exactly the results whose inputs did not change.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from flower_data.action_spaces import ActionSpace
+from flower_data.episode import ReadSlice
+from flower_data.manifest import DatasetEntry, Manifest
+from flower_data.sources import open_source
+
+#: Version of what a task writes: bumped whenever its bytes would change for the same inputs (it is
+#: in every fingerprint, so a bump invalidates resume). 3: the passes parse only the fields the
+#: entry uses (``reading.read_keys``); 4: blocked statistics updates; 5: zarr and HDF5 readers too.
+BUILD_FORMAT = 5
+#: Folder (under the output) for per-task records: statistics parts and completion records.
+STATE_DIR = "_build"
+
+
+class BuildError(ValueError):
+    """The build cannot go on (bad data policy, a dataset with nothing usable); says which dataset."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildOptions:
+    """What the user chose besides the manifest; every field that changes output bytes is fingerprinted."""
+
+    output: str
+    """Soup folder: soup.json, <dataset>/*.tar, report.md, plots/."""
+    shard_size: int = 2000
+    """Target samples per shard; a task's samples are split evenly over ceil(n / shard_size) shards."""
+    max_episodes_per_task: int = 64
+    """Largest episode range one task reads (slices are also aligned to source files)."""
+    seed: int = 0
+    """Seed of the sample order inside each task's shards."""
+    jpeg_quality: int = 95
+    """JPEG quality of the resized images."""
+    strict: bool = False
+    """Fail on any skipped episode instead of counting it."""
+    allow_foreign_files: bool = False
+    """Build into an output folder that holds files this build did not write (they are left untouched);
+    without it such a folder is refused (``output.inspect_output``)."""
+
+    def __post_init__(self) -> None:
+        if self.shard_size < 1:
+            raise ValueError(f"shard_size must be >= 1, got {self.shard_size}")
+        if self.max_episodes_per_task < 1:
+            raise ValueError(f"max_episodes_per_task must be >= 1, got {self.max_episodes_per_task}")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be in [0, 2**32), got {self.seed}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildTask:
+    """One unit of work: one ReadSlice of one dataset."""
+
+    dataset: str
+    """Manifest name of the dataset."""
+    ordinal: int
+    """Position of the slice in the dataset's plan (fixes its shard indices and sample order)."""
+    part: ReadSlice
+    """The episodes it reads."""
+
+    @property
+    def task_id(self) -> str:
+        return f"{self.dataset}-{self.ordinal:05d}"
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildContext:
+    """What every task needs besides its own slice; shipped once to the cluster."""
+
+    manifest: Manifest
+    """The validated manifest."""
+    options: BuildOptions
+    """The user's options."""
+
+    def entry(self, dataset: str) -> DatasetEntry:
+        return self.manifest.dataset(dataset)
+
+    def space(self, dataset: str) -> ActionSpace:
+        return self.manifest.action_spaces[self.entry(dataset).action_space]
+
+
+def digest(obj: Any) -> str:
+    """SHA-256 of ``obj`` as sorted-key JSON: the fingerprint of a task's inputs."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def plan_tasks(manifest: Manifest, max_episodes: int) -> list[BuildTask]:
+    """One task per ReadSlice, datasets in manifest order, slices in stored order."""
+    tasks: list[BuildTask] = []
+    for d in manifest.datasets:
+        src = open_source(d.name, d.source.format, d.source.path, d.source.split, d.source.options)
+        for i, part in enumerate(src.plan(max_episodes)):
+            tasks.append(BuildTask(dataset=d.name, ordinal=i, part=part))
+    return tasks
