@@ -15,9 +15,19 @@ Then the resident memory (main + workers) of (b, 2 workers) after each of five p
 
 Targets: (b, aug off, 1 worker) >= 0.85 x (a); (b, 2 workers) >= 3 x (c); memory within 10 %.
 
+``--verify-cost`` instead measures what integrity checking costs (``verify=True``: every shard
+hashed against soup.json on first open, every sample's values checked) against ``verify=False``,
+the two back to back in each round, order alternating: 0 (main process), 1 and 2 workers,
+augmentation off (the cheapest pipeline, so the largest share). Each run times a fresh loader from
+its start over its first epoch (every shard hashed once, worker start-up included) and over its
+second (shards already verified: only the value checks), samples/s and CPU time per sample. The
+two checks are also timed on their own clock inside one-epoch runs (main process), which the
+machine's load hardly moves: hashing (``reader.verify_file``) and the value check (``bad_rows``).
+
 CPU example (about 3 minutes on 2 cores)::
 
     python benchmarks/loader_throughput.py --episodes 80 --out benchmarks/out/loader
+    python benchmarks/loader_throughput.py --episodes 80 --out benchmarks/out/loader --verify-cost
 """
 
 from __future__ import annotations
@@ -138,6 +148,106 @@ def ours(soup_json: Path, workers: int, train: bool, samples: int, passes: int =
     }
 
 
+def verify_run(soup_json: Path, workers: int, verify: bool, samples: int) -> dict[str, float]:
+    """A fresh loader from its start: epoch 1 (every shard opened, so hashed, once), then epoch 2.
+    Run in a child process: a process remembers the shards it verified, as a training run would."""
+    child = subprocess.run(
+        [sys.executable, __file__, "--verify-run", str(soup_json), str(workers), str(int(verify)), str(samples)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return dict(json.loads(child.stdout.strip().splitlines()[-1]))
+
+
+def _verify_run(soup_json: Path, workers: int, verify: bool, samples: int) -> dict[str, float]:
+    from flower_data.streaming import make_loader
+
+    n = -(-samples // BATCH)  # batches of one epoch over all of the rank's streams
+    out: dict[str, float] = {}
+    loader = make_loader(str(soup_json), batch_size=BATCH, num_workers=workers, train=False, seed=0, verify=verify)
+    t0, c0 = time.perf_counter(), cpu_tree(os.getpid())
+    it = iter(loader)
+    for epoch in (1, 2):
+        for _ in range(n):
+            next(it)
+        t1, c1 = time.perf_counter(), cpu_tree(os.getpid())  # workers still alive: their CPU counts
+        out[f"epoch{epoch}_samples_per_s"] = n * BATCH / (t1 - t0)
+        out[f"epoch{epoch}_cpu_us"] = 1e6 * (c1 - c0) / (n * BATCH)
+        t0, c0 = t1, c1
+    assert loader.stats()["skipped_total"] == 0, loader.stats()
+    return out
+
+
+def verify_parts(soup_json: Path, samples: int, rounds: int) -> dict[str, float]:
+    """CPU time inside the two checks during real loader runs (one epoch, main process, a fresh
+    memory of verified shards each): the checks' own clock, so the machine's load hardly moves it.
+    Medians over ``rounds``, in us per sample, with the run's whole CPU time per sample beside them."""
+    from flower_data.streaming import loader as loader_mod
+    from flower_data.streaming import make_loader
+    from flower_data.streaming import reader as reader_mod
+
+    spent = {"hash_us": 0.0, "values_us": 0.0}
+
+    def timed(key: str, fn: Any) -> Any:
+        def wrapper(*a: Any, **k: Any) -> Any:
+            c0 = time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                spent[key] += time.thread_time() - c0
+
+        return wrapper
+
+    n = -(-samples // BATCH)
+    per: list[dict[str, float]] = []
+    saved = reader_mod.verify_file, loader_mod.bad_rows
+    reader_mod.verify_file = timed("hash_us", reader_mod.verify_file)
+    loader_mod.bad_rows = timed("values_us", loader_mod.bad_rows)
+    try:
+        for _ in range(rounds):
+            reader_mod._file_digests.clear()  # as in a fresh process: every shard hashed once
+            spent.update(hash_us=0.0, values_us=0.0)
+            it = iter(make_loader(str(soup_json), batch_size=BATCH, num_workers=0, train=False, seed=0))
+            c0 = time.thread_time()
+            for _ in range(n):
+                next(it)
+            run = {"loader_us": time.thread_time() - c0, **spent}
+            per.append({k: 1e6 * v / (n * BATCH) for k, v in run.items()})
+    finally:
+        reader_mod.verify_file, loader_mod.bad_rows = saved
+    return {k: float(np.median([p[k] for p in per])) for k in per[0]}
+
+
+def verify_cost(soup_json: Path, samples: int, rounds: int) -> dict[str, Any]:
+    """verify on / off back to back per round (order alternating); medians and per-round ratios."""
+    runs: list[dict[str, dict[str, float]]] = []
+    for r in range(rounds):
+        one: dict[str, dict[str, float]] = {}
+        for w in (0, 1, 2):
+            for verify in (True, False) if r % 2 == 0 else (False, True):
+                one[f"w{w}_{'verify' if verify else 'noverify'}"] = verify_run(soup_json, w, verify, samples)
+        runs.append(one)
+    keys = list(runs[0]["w1_verify"])
+    res: dict[str, Any] = {"cores": os.cpu_count(), "samples": samples, "batch_size": BATCH, "rounds": runs}
+    res["median"] = {p: {k: float(np.median([r[p][k] for r in runs])) for k in keys} for p in runs[0]}
+    res["ratios"] = {  # verify / noverify per round, then the median: samples/s (< 1 = slower), CPU (> 1 = dearer)
+        f"w{w} {k}": float(np.median([r[f"w{w}_verify"][k] / r[f"w{w}_noverify"][k] for r in runs]))
+        for w in (0, 1, 2)
+        for k in keys
+    }
+    res["parts_us_per_sample"] = verify_parts(soup_json, samples, rounds)
+    print(f"{'pipeline':16s} " + " ".join(f"{k:>22s}" for k in keys) + f"   (medians of {rounds} rounds)")
+    for p, m in res["median"].items():
+        print(f"{p:16s} " + " ".join(f"{m[k]:22.1f}" for k in keys))
+    for k, v in res["ratios"].items():
+        print(f"verify / noverify {k:34s} {v:6.3f}")
+    parts = res["parts_us_per_sample"]
+    for k, v in parts.items():
+        print(f"epoch 1, main process, CPU us per sample: {k:10s} {v:6.1f}  ({100 * v / parts['loader_us']:.1f} %)")
+    return res
+
+
 def tfdata(rlds: Path, soup_json: Path, samples: int) -> dict[str, float]:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     import tensorflow as tf
@@ -235,8 +345,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="benchmarks/out/loader", help="work folder; results.json goes here")
     ap.add_argument("--passes", type=int, default=5, help="passes for the memory check (default 5)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of all pipelines; medians are reported (default 3)")
+    ap.add_argument("--verify-cost", action="store_true", help="only verify=True vs verify=False (verify.json)")
+    ap.add_argument("--verify-run", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--tfdata-only", nargs=3, metavar=("RLDS", "SOUP", "SAMPLES"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.verify_run:
+        sj, w, v, n = args.verify_run
+        print(json.dumps(_verify_run(Path(sj), int(w), bool(int(v)), int(n))))
+        return 0
     if args.tfdata_only:
         rl, sj, n = args.tfdata_only
         print(json.dumps(tfdata(Path(rl), Path(sj), int(n))))
@@ -245,6 +361,11 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rlds, soup_json = prepare(out, args.episodes)
     total = bare_loop(soup_json)[1]
+    if args.verify_cost:
+        res_v = verify_cost(soup_json, total, args.rounds)
+        (out / "verify.json").write_text(json.dumps(res_v, indent=2) + "\n")
+        print(f"wrote {out / 'verify.json'}")
+        return 0
     rounds = [one_round(rlds, soup_json, total) for _ in range(args.rounds)]
     med = {p: {k: float(np.median([r[p][k] for r in rounds])) for k in ("samples_per_s", "cpu_us")} for p in PIPELINES}
     res: dict[str, Any] = {"cores": os.cpu_count(), "samples": total, "batch_size": BATCH, "rounds": rounds}

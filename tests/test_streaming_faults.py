@@ -1,8 +1,11 @@
-"""Faults (damaged tar, JPEG, npy, JSON, missing shard, HTTP errors) and remote reading with a cache."""
+"""Faults (damaged tar, JPEG, npy, JSON, missing shard, HTTP errors, stalled and refused
+connections) and remote reading with a cache."""
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import http.server
 import io
 import itertools
 import logging
@@ -11,26 +14,46 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 import pytest
 import torch
 from soup_factory import Soup, Spec, make_soup, rewrite_member, sample_offset, stream_keys
 
-from flower_data.shards import decode_sample
-from flower_data.soup import load_soup
+from flower_data.shards import decode_sample, sha256_file
+from flower_data.soup import load_soup, write_soup
 from flower_data.streaming import make_loader
 from flower_data.streaming.decode import SampleError, _fast_sample, parse_sample
 from flower_data.streaming.partition import DatasetPartition
-from flower_data.streaming.reader import Missing, ShardReader, ShardRef, iter_tar
+from flower_data.streaming.reader import Missing, ShardReader, ShardRef, iter_tar, open_curl
 
 
 def _shard(s: Soup, d: str, i: int) -> Path:
     return s.path.parent / s.index.dataset(d).shards[i].name
+
+
+def _reindex(s: Soup) -> None:
+    """Rewrite soup.json's shard sizes and SHA-256 from the files: damage the index agrees with (a
+    converter's fault, not a flipped bit), which only the decode-level checks can catch."""
+    idx = load_soup(s.path)
+    datasets = tuple(
+        replace(
+            d,
+            shards=tuple(
+                replace(x, bytes=(s.path.parent / x.name).stat().st_size, sha256=sha256_file(s.path.parent / x.name))
+                for x in d.shards
+            ),
+        )
+        for d in idx.datasets
+    )
+    write_soup(s.path, replace(idx, datasets=datasets))
 
 
 def test_faults_are_counted_by_reason_skipped_and_warned_once(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -44,6 +67,7 @@ def test_faults_are_counted_by_reason_skipped_and_warned_once(tmp_path: Path, ca
     cut = sample_offset(path1, k1[15]) + 100  # inside sample 15's first header: 15..19 are lost
     path1.write_bytes(path1.read_bytes()[:cut])
     bad.update({k: "truncated_tar" for k in k1[15:]})
+    _reindex(s)
 
     loader = make_loader(str(s.path), batch_size=9, train=False, shuffle_buffer=6)
     with caplog.at_level(logging.WARNING, logger="flower_data.streaming"):
@@ -136,7 +160,8 @@ def test_http_soup_with_cache_matches_local_and_counts_http_errors(tmp_path: Pat
         assert load_soup(url).shard_urls("a")[0].startswith("http://127.0.0.1")
         limit = 2 * max(shard_bytes)
         cache = tmp_path / "cache"
-        for kw in ({}, {"cache_dir": str(cache), "cache_limit_bytes": limit}):
+        options: list[dict[str, Any]] = [{}, {"cache_dir": str(cache), "cache_limit_bytes": limit}]
+        for kw in options:
             remote = list(itertools.islice(make_loader(url, batch_size=8, seed=3, num_workers=1, **kw), 6))
             for x, y in zip(local, remote, strict=True):
                 assert x["key"] == y["key"] and torch.equal(x["images"]["primary"], y["images"]["primary"])
@@ -208,3 +233,94 @@ def test_reader_reuses_the_open_shard_for_runs_that_follow_on(tmp_path: Path) ->
     assert [i["__key__"].decode() for i in items if not isinstance(i, Missing)] == s.shard_keys["d"][0][1:3]
     assert reader.opened == 2
     reader.close()
+
+
+@contextlib.contextmanager
+def stalling_server(root: Path, stall: dict[str, int]) -> Iterator[str]:
+    """Serves ``root`` on 127.0.0.1 (a free port). For a path in ``stall`` it sends the headers (the
+    whole Content-Length) and that many bytes of the body, then goes silent until the server stops."""
+    stop = threading.Event()
+
+    class Handler(http.server.SimpleHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
+
+        def do_GET(self) -> None:
+            cut = stall.get(self.path.lstrip("/"))
+            if cut is None:
+                super().do_GET()
+                return
+            data = (root / self.path.lstrip("/")).read_bytes()
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data[:cut])
+            self.wfile.flush()
+            stop.wait(120)  # silent: the client has to give up by itself
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(root)))
+    thread = threading.Thread(target=srv.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{srv.server_address[1]}"
+    finally:
+        stop.set()
+        srv.shutdown()
+        srv.server_close()
+        thread.join(10)
+
+
+@pytest.mark.timeout(60)  # today's failure: the loader waits on the stalled server forever
+@pytest.mark.parametrize("cached", [False, True])
+def test_a_stalled_server_is_given_up_on_and_its_samples_counted(tmp_path: Path, cached: bool) -> None:
+    s = make_soup(tmp_path / "soup", [Spec(name="d", episodes=2, steps=10, shards=2)], image_size=(8, 8))
+    k0, k1 = s.shard_keys["d"]
+    name = s.index.dataset("d").shards[0].name
+    cut = sample_offset(_shard(s, "d", 0), k0[5]) + 512  # half the body: samples 0-4 whole, 5's first header
+    # Streamed, samples 0-4 arrive and are used; a cached shard is used only whole, so none of it is.
+    lost = set(k0) if cached else set(k0[5:])
+    kw: dict[str, Any] = {"cache_dir": str(tmp_path / "cache")} if cached else {}
+    with stalling_server(s.path.parent, {name: cut}) as url:
+        loader = make_loader(
+            f"{url}/soup.json",
+            batch_size=20 - len(lost),  # every good sample of the epoch, so the epoch's one window is read once
+            train=False,
+            shuffle_buffer=20,
+            retries=2,
+            retry_delay=0.01,
+            stall_timeout_s=1,
+            **kw,
+        )
+        batch = next(iter(loader))
+    part = DatasetPartition(seed=0, dataset=0, shard_samples=(10, 10), num_streams=1, stream=0, window=20)
+    taken = stream_keys(s, part, range(loader.state_dict()["positions"][0][0]))
+    assert sorted(batch["key"]) == sorted(f"d/{k}" for k in k0 + k1 if k not in lost)
+    assert batch["key"] == [k for k in taken if k.split("/")[1] not in lost]
+    n_lost = sum(k.split("/")[1] in lost for k in taken)
+    assert n_lost > 0 and loader.stats()["skipped"] == {"connection_error": n_lost}
+
+
+def test_a_refused_connection_is_a_connection_error_retried_as_configured(tmp_path: Path) -> None:
+    s = make_soup(tmp_path, [Spec(name="d", episodes=1, steps=6, shards=1)], image_size=(8, 8))
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))  # bound, never listening: every connection to it is refused
+        base = f"http://127.0.0.1:{sock.getsockname()[1]}"
+        info = s.index.dataset("d").shards[0]
+        ref = ShardRef(url=f"{base}/{info.name}", samples=6, bytes=info.bytes, sha256=info.sha256, cache_name=info.name)
+        calls: list[str] = []
+
+        def counted(u: str) -> IO[bytes]:
+            calls.append(u)
+            return open_curl(u)
+
+        items, error = ShardReader(retries=3, retry_delay=0.0, opener=counted).read(ref, 0, 4)
+        assert len(calls) == 3
+        assert [getattr(i, "reason", None) for i in items] == ["connection_error"] * 4
+        assert error is not None and "curl exit 7" in error
+        # One attempt (no retry to hide a first misreading): still a connection error, not a truncated tar.
+        for _ in range(3):
+            items, _ = ShardReader(retries=1).read(ref, 0, 6)
+            assert [getattr(i, "reason", None) for i in items] == ["connection_error"] * 6
+        loader = make_loader(s.index.with_location(base), batch_size=2, retries=1, shuffle_buffer=6)
+        with pytest.raises(RuntimeError, match=r"no readable sample.*connection_error"):
+            next(iter(loader))

@@ -4,7 +4,8 @@ Stages (one module each)::
 
     mixing.py     which dataset each sample slot draws from   (pure: seed, rank, sample counter)
     partition.py  which samples each (rank, worker) stream reads, in which order (pure: positions)
-    reader.py     raw tar members of shard runs, local / http(s) / cached, faults as markers
+    reader.py     raw tar members of shard runs, local / http(s) / cached, checked against soup.json's
+                  SHA-256, every remote read bounded in time, faults as markers
     decode.py     decode, augment, collate rows into the batch contract
     loader.py     SoupStream (one stream) and FlowerLoader (a rank's iterator, state, stats)
 

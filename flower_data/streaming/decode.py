@@ -2,8 +2,9 @@
 
 Decoding goes through :func:`flower_data.shards.decode_sample` (the format's single reader) and
 Pillow (libjpeg-turbo) for JPEG. A sample that cannot be decoded raises :class:`SampleError` with a
-reason: ``bad_jpeg``, ``bad_npy``, ``bad_json``, ``bad_sample`` (any other format fault) or
-``wrong_shape`` (image size, action or proprio dims that disagree with the soup index).
+reason: ``bad_jpeg``, ``bad_npy``, ``bad_json``, ``bad_sample`` (any other format fault),
+``wrong_shape`` (image size, action or proprio dims that disagree with the soup index) or
+``bad_values`` (:func:`check_values`: values outside the sample contract).
 
 Training augmentation (FLOWER's recipe, FLOWER.md): random-resized crop back to the stored size
 with scale [0.8, 1.0] and aspect ratio [0.9, 1.1], then brightness, contrast and saturation factors
@@ -134,6 +135,108 @@ def parse_sample(raw: Mapping[str, Any]) -> ShardSample:
         return fast if fast is not None else decode_sample(raw)
     except ShardFormatError as e:
         raise SampleError(_format_reason(e), str(e)) from e
+
+
+VALUE_TOLERANCE = 1e-5
+"""Slack on the [-1, 1] bound of normalised dims (normalisation clips to exactly +-1 in float64)."""
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+@dataclass(frozen=True)
+class ValueBounds:
+    """Per-dim bounds on ``abs(value)`` of one dataset's arrays: ``1 + VALUE_TOLERANCE`` on the
+    normalised dims, the largest float32 elsewhere (so only finiteness is required there)."""
+
+    actions: np.ndarray
+    """float32 [D]."""
+    proprio: np.ndarray | None
+    """float32 [P], or None where the dataset has no proprio."""
+
+
+def value_bounds(action_mask: Any, proprio_mask: Any | None) -> ValueBounds:
+    """Bounds from the statistics' normalisation masks (True = normalised dim)."""
+
+    def bound(mask: Any) -> np.ndarray:
+        return np.where(np.asarray(mask, dtype=bool), 1.0 + VALUE_TOLERANCE, _F32_MAX).astype(np.float32)
+
+    return ValueBounds(actions=bound(action_mask), proprio=None if proprio_mask is None else bound(proprio_mask))
+
+
+def _out_of_bounds(a: np.ndarray, bound: np.ndarray) -> tuple[int, ...] | None:
+    # One comparison covers NaN (never <=), inf (above the float32 maximum) and the [-1, 1] range.
+    ok = np.abs(a) <= bound
+    if ok.all():
+        return None
+    return tuple(int(i) for i in np.argwhere(~ok)[0])
+
+
+def check_values(s: ShardSample, bounds: ValueBounds, *, where: str) -> None:
+    """Raise ``SampleError("bad_values")`` unless the sample's values keep the contract: actions and
+    proprio finite, normalised dims within [-1, 1] (``VALUE_TOLERANCE``), ``actions_valid`` bytes 0
+    or 1. Arrays whose shape disagrees with the bounds are left to :func:`fill_row` (wrong_shape)."""
+    for member, a, bound in (
+        ("actions.npy", s.actions, bounds.actions),
+        ("proprio.npy", s.proprio, bounds.proprio),
+    ):
+        if a is None or bound is None or a.shape[-1:] != bound.shape:
+            continue
+        at = _out_of_bounds(a, bound)
+        if at is not None:
+            rule = "normalised dims must be within [-1, 1]" if bound[at[-1]] < 2 else "values must be finite"
+            raise SampleError("bad_values", f"{where}: {member} holds {a[at]} at {list(at)}; {rule}")
+    flags = s.actions_valid.view(np.uint8)
+    if flags.size and flags.max() > 1:
+        raise SampleError("bad_values", f"{where}: actions_valid.npy holds byte {int(flags.max())}, not a boolean")
+
+
+@dataclass(frozen=True)
+class BoundTable:
+    """:class:`ValueBounds` of every dataset of a soup, padded to the batch's widths, to check whole
+    batches at once (per sample, the checks' numpy calls cost ~15 us; per batch, under 1 us a row).
+    Padding columns get ``1 + VALUE_TOLERANCE`` (they hold zeros)."""
+
+    actions: np.ndarray
+    """float32 [datasets, Dmax]."""
+    proprio: np.ndarray
+    """float32 [datasets, Pmax]."""
+
+
+def bound_table(bounds: list[ValueBounds], layout: Layout) -> BoundTable:
+    pad = 1.0 + VALUE_TOLERANCE
+    acts = np.full((len(bounds), layout.max_action_dim), pad, dtype=np.float32)
+    prop = np.full((len(bounds), layout.max_proprio_dim), pad, dtype=np.float32)
+    for i, b in enumerate(bounds):
+        acts[i, : b.actions.size] = b.actions
+        if b.proprio is not None:
+            prop[i, : b.proprio.size] = b.proprio
+    return BoundTable(actions=acts, proprio=prop)
+
+
+def bad_rows(batch: Mapping[str, Any], table: BoundTable) -> list[int]:
+    """Rows of a filled batch (:func:`empty_batch` arrays) whose values break the contract of
+    :func:`check_values` (their dataset's bounds; actions_valid bytes 0 or 1)."""
+    d = batch["dataset"]
+    ok = (np.abs(batch["actions"]) <= table.actions[d][:, None, :]).all(axis=(1, 2))
+    if table.proprio.shape[1]:
+        ok &= (np.abs(batch["proprio"]) <= table.proprio[d]).all(axis=1)
+    if batch["actions_valid"].size:
+        ok &= batch["actions_valid"].view(np.uint8).max(axis=1) <= 1
+    return [int(j) for j in np.flatnonzero(~ok)]
+
+
+def row_fault(batch: Mapping[str, Any], j: int, table: BoundTable, *, where: str) -> SampleError:
+    """The ``bad_values`` error for row ``j`` of a batch that :func:`bad_rows` named."""
+    d = int(batch["dataset"][j])
+    for member, row, bound in (
+        ("actions.npy", batch["actions"][j], table.actions[d]),
+        ("proprio.npy", batch["proprio"][j], table.proprio[d]),
+    ):
+        at = _out_of_bounds(row, bound)
+        if at is not None:
+            rule = "normalised dims must be within [-1, 1]" if bound[at[-1]] < 2 else "values must be finite"
+            return SampleError("bad_values", f"{where}: {member} holds {row[at]} at {list(at)}; {rule}")
+    flags = batch["actions_valid"][j].view(np.uint8)
+    return SampleError("bad_values", f"{where}: actions_valid.npy holds byte {int(flags.max())}, not a boolean")
 
 
 def decode_jpeg(data: bytes, size: tuple[int, int], *, where: str) -> Image.Image:

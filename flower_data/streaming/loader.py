@@ -24,13 +24,19 @@ from flower_data.soup import SoupDataset, SoupIndex, load_soup
 from flower_data.streaming.decode import (
     Layout,
     SampleError,
+    ValueBounds,
+    bad_rows,
     batch_nbytes,
+    bound_table,
+    check_values,
     empty_batch,
     fill_row,
     finish_batch,
     new_storage,
     own_batch,
     parse_sample,
+    row_fault,
+    value_bounds,
 )
 from flower_data.streaming.mixing import batch_choices
 from flower_data.streaming.partition import DatasetPartition, Window, elastic_position, worker_batches
@@ -75,13 +81,19 @@ class LoaderConfig:
     cache_limit_bytes: int | None
     """Size limit of the cache (least recently used shards are evicted); None = unlimited."""
     retries: int
-    """Attempts per remote shard read before its samples are skipped as http_error."""
+    """Attempts per remote shard read before its samples are skipped (connection_error, http_error, ...)."""
     retry_delay: float
     """Seconds before the first retry (doubling after each)."""
     prefetch_factor: int
     """Batches each worker prepares ahead."""
     pin_memory: bool
     """Pin batch memory (for GPU transfer)."""
+    verify: bool = True
+    """Check every shard against the index's SHA-256 (checksum_mismatch) and every sample's values
+    against the contract (bad_values); docs/streaming.md, Integrity, says when and what it costs."""
+    stall_timeout_s: int = 30
+    """Seconds a remote read may go without a byte (or stay below 1 KiB/s) before it is aborted,
+    then retried, then skipped as connection_error."""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -96,6 +108,8 @@ class LoaderConfig:
             raise ValueError("views must name at least one image view, e.g. ('primary',)")
         if self.retries < 1:
             raise ValueError(f"retries must be >= 1, got {self.retries}")
+        if not isinstance(self.stall_timeout_s, int) or self.stall_timeout_s < 1:
+            raise ValueError(f"stall_timeout_s must be a whole number of seconds >= 1, got {self.stall_timeout_s!r}")
 
     @property
     def streams_per_rank(self) -> int:
@@ -110,6 +124,11 @@ def _layout(soup: SoupIndex, cfg: LoaderConfig) -> Layout:
         max_action_dim=soup.max_action_dim,
         max_proprio_dim=soup.max_proprio_dim,
     )
+
+
+def _bounds(ds: SoupDataset) -> ValueBounds:
+    st = ds.statistics
+    return value_bounds(st.action.mask, st.proprio.mask if st.proprio is not None else None)
 
 
 def _refs(soup: SoupIndex, dataset: str) -> list[ShardRef]:
@@ -237,8 +256,16 @@ class SoupStream(torch.utils.data.IterableDataset):
         cursors = []
         for d, ds in enumerate(soup.datasets):
             part = _partition(soup, cfg, d, logical, world=cfg.world_size, k=k, rank=cfg.rank)
-            reader = ShardReader(cache=cache, retries=cfg.retries, retry_delay=cfg.retry_delay)
+            reader = ShardReader(
+                cache=cache,
+                retries=cfg.retries,
+                retry_delay=cfg.retry_delay,
+                verify=cfg.verify,
+                stall_timeout_s=cfg.stall_timeout_s,
+            )
             cursors.append(_Cursor(part, _refs(soup, ds.name), reader, self.positions[logical][d]))
+        bounds = [_bounds(ds) for ds in soup.datasets]
+        table = bound_table(bounds, layout) if cfg.verify else None
         weights = [ds.weight for ds in soup.datasets]
         space_index = [soup.action_space_index(ds.action_space) for ds in soup.datasets]
         faults = dict(self.faults[logical])
@@ -250,6 +277,8 @@ class SoupStream(torch.utils.data.IterableDataset):
         while True:
             slot, buffer = ring.take(b) if ring is not None else (-1, None)
             arr = empty_batch(layout, cfg.batch_size, shared=shared, buffer=buffer)
+            rngs: list[np.random.Generator | None] = []
+            urls: list[str] = []
             for j, d in enumerate(
                 batch_choices(weights, seed=cfg.seed, rank=cfg.rank, batch=b, batch_size=cfg.batch_size)
             ):
@@ -257,7 +286,18 @@ class SoupStream(torch.utils.data.IterableDataset):
                 rng = None
                 if cfg.train:
                     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _TAG_AUGMENT, cfg.rank, b, j]))
-                self._fill(arr, j, int(d), cursors[d], faults, layout, rng, space_index[d], ds)
+                rngs.append(rng)
+                urls.append(self._fill(arr, j, int(d), cursors[d], faults, layout, rng, space_index[d], ds, None))
+            if table is not None:
+                # Values are checked for the whole batch at once; a bad row is counted and refilled
+                # with the dataset's next sample (checked alone, as it comes).
+                for j in bad_rows(arr, table):
+                    d = int(arr["dataset"][j])
+                    ds = soup.datasets[d]
+                    e = row_fault(arr, j, table, where=f"dataset {ds.name} sample {arr['key'][j].split('/', 1)[1]}")
+                    faults[e.reason] = faults.get(e.reason, 0) + 1
+                    _warn_once(urls[j], f"skipping bad sample in {urls[j]}: {e}")
+                    self._fill(arr, j, d, cursors[d], faults, layout, rngs[j], space_index[d], ds, bounds[d])
             batch = finish_batch(arr)
             batch["_stream"] = {
                 "logical": logical,
@@ -280,7 +320,10 @@ class SoupStream(torch.utils.data.IterableDataset):
         rng: np.random.Generator | None,
         space_index: int,
         ds: SoupDataset,
-    ) -> None:
+        bounds: ValueBounds | None,
+    ) -> str:
+        """Fill row ``j`` with the dataset's next usable sample (values checked here only with
+        ``bounds``); the sample's shard URL."""
         failures = 0
         while True:
             raw, url = cursor.take()
@@ -288,6 +331,8 @@ class SoupStream(torch.utils.data.IterableDataset):
                 if isinstance(raw, Missing):
                     raise SampleError(raw.reason, "")
                 sample = parse_sample(raw)
+                if bounds is not None:
+                    check_values(sample, bounds, where=f"dataset {ds.name} sample {sample.key}")
                 fill_row(
                     arr,
                     j,
@@ -303,7 +348,7 @@ class SoupStream(torch.utils.data.IterableDataset):
                     control_hz=float(ds.control_hz),
                     rng=rng,
                 )
-                return
+                return url
             except SampleError as e:
                 faults[e.reason] = faults.get(e.reason, 0) + 1
                 if str(e):
@@ -499,6 +544,8 @@ def make_loader(
     retry_delay: float = 0.5,
     prefetch_factor: int = 2,
     pin_memory: bool = False,
+    verify: bool = True,
+    stall_timeout_s: int = 30,
 ) -> FlowerLoader:
     """The loader of one rank (see :class:`LoaderConfig` for the arguments); ``soup`` is a path, URL or index."""
     index = load_soup(soup) if isinstance(soup, str) else soup
@@ -517,5 +564,7 @@ def make_loader(
         retry_delay=retry_delay,
         prefetch_factor=prefetch_factor,
         pin_memory=pin_memory,
+        verify=verify,
+        stall_timeout_s=stall_timeout_s,
     )
     return FlowerLoader(index, cfg)
