@@ -9,16 +9,7 @@ build turns into a skipped episode.
 JPEG draft mode
 ---------------
 Pillow can decode a JPEG at 1/2, 1/4 or 1/8 scale inside the IDCT (``Image.draft``), which is
-several times faster for large frames, but that scaling is a box-like filter, not Lanczos. We
-measured draft + Lanczos against full decode + Lanczos to 224x224 on a photograph and a blurred
-texture at several sizes (Pillow's own sample photo, re-encoded at quality 95):
-
-=====================================  ============================  ==========
-draft request                          difference (0-255 levels)     time
-=====================================  ============================  ==========
-to the target (e.g. 900² -> 225²)      mean 1.4-2.2, p99 11-18, max 54  2-3x faster
-to 2x the target (900² -> 450²)        mean 0.42, p99 3, max 9        2.5x faster
-=====================================  ============================  ==========
+several times faster for large frames, but that scaling is a box-like filter, not Lanczos.
 
 Drafting all the way to the target size aliases visibly, so we draft only as far as keeps at
 least twice the target size in both dimensions (``draft(None, (2w, 2h))``) and let Lanczos do the
