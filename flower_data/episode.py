@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from flower_data.skip_reasons import SkipReason
+
 #: Images of one view over an episode: encoded frames, or decoded uint8 pixels [T, H, W, 3].
 ImageSeq = Sequence[bytes] | np.ndarray
 
@@ -95,7 +97,7 @@ class RawEpisode:
                 self.dataset,
                 self.episode_id,
                 key,
-                "missing_key",
+                SkipReason.MISSING_KEY,
                 f"no step field {key!r}; the episode has {sorted(self.steps)}",
             ) from None
 
@@ -128,12 +130,15 @@ class Skip:
     dataset: str
     index: int
     episode_id: str
-    reason: str
-    """Category, e.g. ``nan_action``, ``missing_key``, ``undecodable_image``, ``too_short``,
-    ``corrupt_record``, ``wrong_shape``, ``filtered:unsuccessful``, ``filtered:empty_instruction``."""
+    reason: SkipReason
+    """Category (``flower_data.skip_reasons``); a counter string (a ``Skip`` read back from JSON) is
+    turned into its member, an unknown one is a ``ValueError``."""
     field: str | None = None
     """The offending field, where there is one."""
     detail: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "reason", SkipReason(self.reason))
 
     def message(self) -> str:
         f = f", field {self.field!r}" if self.field else ""
@@ -143,7 +148,7 @@ class Skip:
 class EpisodeError(ValueError):
     """Bad data in one episode. Carries what a ``Skip`` needs, so callers can count instead."""
 
-    def __init__(self, dataset: str, episode_id: str, field: str | None, reason: str, detail: str) -> None:
+    def __init__(self, dataset: str, episode_id: str, field: str | None, reason: SkipReason, detail: str) -> None:
         self.dataset = dataset
         self.episode_id = episode_id
         self.field = field

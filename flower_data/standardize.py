@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from flower_data.episode import Episode, EpisodeError, ImageSeq, RawEpisode
+from flower_data.skip_reasons import SkipReason
 
 if TYPE_CHECKING:
     from flower_data.action_spaces import ActionSpace
@@ -131,28 +132,33 @@ def resolve_options(entry: EntryFields, transform: Transform | None) -> dict[str
 # ---------------------------------------------------------------- field access
 
 
-def _err(raw: RawEpisode, key: str | None, reason: str, detail: str) -> EpisodeError:
+def _err(raw: RawEpisode, key: str | None, reason: SkipReason, detail: str) -> EpisodeError:
     return EpisodeError(raw.dataset, raw.episode_id, key, reason, detail)
 
 
 def _numeric(
-    raw: RawEpisode, key: str, *, dims: int | None = None, min_dims: int = 1, nan_reason: str = "nan_action"
+    raw: RawEpisode,
+    key: str,
+    *,
+    dims: int | None = None,
+    min_dims: int = 1,
+    nan_reason: SkipReason = SkipReason.NAN_ACTION,
 ) -> np.ndarray:
     """Step field ``key`` as float64 ``[T, D]`` (a ``[T]`` field becomes ``[T, 1]``), finite."""
     value = raw.field(key)
     try:
         x = np.asarray(value)
     except ValueError as e:
-        raise _err(raw, key, "wrong_shape", f"steps do not stack into one array: {e}") from None
+        raise _err(raw, key, SkipReason.WRONG_SHAPE, f"steps do not stack into one array: {e}") from None
     if x.dtype.kind not in "biuf":
-        raise _err(raw, key, "wrong_dtype", f"expected numbers, got dtype {x.dtype}")
+        raise _err(raw, key, SkipReason.WRONG_DTYPE, f"expected numbers, got dtype {x.dtype}")
     if x.ndim == 1:
         x = x[:, None]
     if x.ndim != 2 or x.shape[0] != raw.length:
-        raise _err(raw, key, "wrong_shape", f"expected [T={raw.length}, D], got {list(x.shape)}")
+        raise _err(raw, key, SkipReason.WRONG_SHAPE, f"expected [T={raw.length}, D], got {list(x.shape)}")
     if (dims is not None and x.shape[1] != dims) or x.shape[1] < min_dims:
         want = f"{dims}" if dims is not None else f">= {min_dims}"
-        raise _err(raw, key, "wrong_shape", f"expected {want} dims per step, got {x.shape[1]}")
+        raise _err(raw, key, SkipReason.WRONG_SHAPE, f"expected {want} dims per step, got {x.shape[1]}")
     x = x.astype(np.float64)
     bad = ~np.isfinite(x).all(axis=1)
     if bad.any():
@@ -208,10 +214,11 @@ def _episode(
     for view, key in entry.images.items():
         frames = raw.field(key)
         if len(frames) != raw.length:
-            raise _err(raw, key, "wrong_shape", f"{len(frames)} frames for {raw.length} steps")
+            raise _err(raw, key, SkipReason.WRONG_SHAPE, f"{len(frames)} frames for {raw.length} steps")
         images[view] = _keep(frames, keep)
     if proprio is None and entry.proprio:
-        parts = [_numeric(raw, k, nan_reason="nan_proprio") for k in (entry.proprio, *options["proprio_extra"])]
+        keys = (entry.proprio, *options["proprio_extra"])
+        parts = [_numeric(raw, k, nan_reason=SkipReason.NAN_PROPRIO) for k in keys]
         proprio = np.concatenate(parts, axis=1)
     start, stop, _ = keep.indices(raw.length)
     return Episode(
@@ -315,7 +322,7 @@ def _bridge(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> 
     state = _numeric(raw, state_key, min_dims=6)
     act = _numeric(raw, entry.action, dims=7)
     if raw.length < 4:
-        raise _err(raw, entry.action, "too_short", f"bridge keeps steps 1..T-2; T={raw.length} leaves < 2")
+        raise _err(raw, entry.action, SkipReason.TOO_SHORT, f"bridge keeps steps 1..T-2; T={raw.length} leaves < 2")
     move = state[2:, :6] - state[1:-1, :6]
     if options["angle_wrap"]:
         move[:, 3:6] = wrap_angle(move[:, 3:6])
@@ -373,7 +380,7 @@ def _cmu_play_fusion(raw: RawEpisode, entry: EntryFields, options: Mapping[str, 
         q = a[:, 3:7]
         zero = np.linalg.norm(q, axis=1) < 1e-8
         if zero.any():
-            raise _err(raw, entry.action, "bad_quaternion", f"zero quaternion at step {int(np.argmax(zero))}")
+            raise _err(raw, entry.action, SkipReason.BAD_QUATERNION, f"zero quaternion at step {int(np.argmax(zero))}")
         actions = np.concatenate([a[:, :3], quat_to_rpy(q, order=options["quat_order"]), a[:, 7:8]], axis=1)
     return _episode(raw, entry, options, actions, name="cmu_play_fusion")
 
@@ -384,16 +391,17 @@ def _droid(raw: RawEpisode, entry: EntryFields, options: Mapping[str, Any]) -> E
     'action' reads ``action_dict``). Kept only if ``/success/`` is in ``episode_metadata/file_path``
     and at least one of ``language_instruction``, ``_2``, ``_3`` is non-empty (the first one is used)."""
     if options["success_only"]:
-        path = raw.metadata.get("episode_metadata/file_path", raw.metadata.get("file_path"))
+        meta_key = "episode_metadata/file_path"
+        path = raw.metadata.get(meta_key, raw.metadata.get("file_path"))
         if path is None:
-            raise _err(raw, "episode_metadata/file_path", "missing_key", f"metadata has {sorted(raw.metadata)}")
+            raise _err(raw, meta_key, SkipReason.MISSING_KEY, f"metadata has {sorted(raw.metadata)}")
         if "/success/" not in _as_text(path):
-            raise _err(raw, "episode_metadata/file_path", "filtered:unsuccessful", f"not a success episode: {path}")
+            raise _err(raw, meta_key, SkipReason.FILTERED_UNSUCCESSFUL, f"not a success episode: {path}")
     keys = (entry.language, f"{entry.language}_2", f"{entry.language}_3")
     texts = [_instruction(raw, k, required=(i == 0)) for i, k in enumerate(keys)]
     language = next((t for t in texts if t), "")
     if not language:
-        raise _err(raw, entry.language, "filtered:empty_instruction", f"all of {list(keys)} are empty")
+        raise _err(raw, entry.language, SkipReason.FILTERED_EMPTY_INSTRUCTION, f"all of {list(keys)} are empty")
     p = "action_dict" if entry.action == "action" else entry.action
     joints = _numeric(raw, f"{p}/joint_position", dims=7)
     grip = 1.0 - _numeric(raw, f"{p}/gripper_position", dims=1)
@@ -485,7 +493,7 @@ def standardize(raw: RawEpisode, entry: EntryFields, space: ActionSpace) -> Epis
     else:
         raise ValueError(f"dataset {entry.name!r}: unknown transform {entry.standardize!r}; known {sorted(TRANSFORMS)}")
     if raw.length == 0:
-        raise _err(raw, None, "too_short", "empty episode (0 steps)")
+        raise _err(raw, None, SkipReason.TOO_SHORT, "empty episode (0 steps)")
     if transform is None:
         ep = _plain(raw, entry, resolve_options(entry, None))
     else:
@@ -500,27 +508,39 @@ def _check(raw: RawEpisode, entry: EntryFields, space: ActionSpace, ep: Episode,
     if a.ndim != 2 or a.shape[1] != space.dim:
         what = entry.standardize or "plain mapping"
         raise _err(
-            raw, key, "wrong_shape", f"actions {list(a.shape)} after {what}; {space.name!r} needs [T, {space.dim}]"
+            raw,
+            key,
+            SkipReason.WRONG_SHAPE,
+            f"actions {list(a.shape)} after {what}; {space.name!r} needs [T, {space.dim}]",
         )
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
-        raise _err(raw, key, "nan_action", f"non-finite action at standardised step {int(np.argmax(bad))}")
+        raise _err(raw, key, SkipReason.NAN_ACTION, f"non-finite action at standardised step {int(np.argmax(bad))}")
     if ep.proprio is not None:
         if ep.proprio.ndim != 2 or len(ep.proprio) != len(a):
-            raise _err(raw, entry.proprio, "wrong_shape", f"proprio {list(ep.proprio.shape)} for {len(a)} actions")
+            raise _err(
+                raw, entry.proprio, SkipReason.WRONG_SHAPE, f"proprio {list(ep.proprio.shape)} for {len(a)} actions"
+            )
         badp = ~np.isfinite(ep.proprio).all(axis=1)
         if badp.any():
             raise _err(
-                raw, entry.proprio, "nan_proprio", f"non-finite proprio at standardised step {int(np.argmax(badp))}"
+                raw,
+                entry.proprio,
+                SkipReason.NAN_PROPRIO,
+                f"non-finite proprio at standardised step {int(np.argmax(badp))}",
             )
     for view, frames in ep.images.items():
         if len(frames) != len(a):
-            raise _err(raw, entry.images[view], "wrong_shape", f"{len(frames)} frames for {len(a)} actions")
+            raise _err(raw, entry.images[view], SkipReason.WRONG_SHAPE, f"{len(frames)} frames for {len(a)} actions")
     if len(a) < 2:
-        raise _err(raw, key, "too_short", f"{len(a)} step(s) after {entry.standardize or 'plain mapping'}; need >= 2")
+        raise _err(
+            raw, key, SkipReason.TOO_SHORT, f"{len(a)} step(s) after {entry.standardize or 'plain mapping'}; need >= 2"
+        )
     if binary_gripper:
         g = a[:, list(space.gripper)]
         off = ~np.isin(g, (0.0, 1.0)).all(axis=1)
         if off.any():
             t = int(np.argmax(off))
-            raise _err(raw, key, "bad_gripper", f"gripper {g[t].tolist()} at standardised step {t} is not 0 or 1")
+            raise _err(
+                raw, key, SkipReason.BAD_GRIPPER, f"gripper {g[t].tolist()} at standardised step {t} is not 0 or 1"
+            )

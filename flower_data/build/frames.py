@@ -16,6 +16,7 @@ import numpy as np
 from flower_data.episode import Episode, EpisodeError
 from flower_data.images import ImageDecodeError, resize_encode
 from flower_data.manifest import DatasetEntry
+from flower_data.skip_reasons import SkipReason
 from flower_data.sources import Source
 
 
@@ -83,12 +84,14 @@ def encode_frames(
                         ep.dataset,
                         ep.episode_id,
                         key,
-                        "undecodable_image",
+                        SkipReason.UNDECODABLE_IMAGE,
                         f"step {t}: frame is {got[1]}x{got[0]} (WxH), the source declares {want[1]}x{want[0]}",
                     )
             try:
                 out.append(resize_encode(frame, size, quality))
             except ImageDecodeError as e:
-                raise EpisodeError(ep.dataset, ep.episode_id, key, "undecodable_image", f"step {t}: {e}") from None
+                raise EpisodeError(
+                    ep.dataset, ep.episode_id, key, SkipReason.UNDECODABLE_IMAGE, f"step {t}: {e}"
+                ) from None
         jpegs[view] = out
     return jpegs

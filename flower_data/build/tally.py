@@ -80,7 +80,7 @@ class DatasetTally:
     def skip_counts(self) -> dict[str, int]:
         counts: dict[str, int] = {}
         for s in self.skips:
-            counts[s.reason] = counts.get(s.reason, 0) + 1
+            counts[str(s.reason)] = counts.get(str(s.reason), 0) + 1
         return dict(sorted(counts.items()))
 
 

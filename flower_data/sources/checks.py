@@ -4,7 +4,8 @@
     check_episode(steps, specs)  ──► EpisodeError(reason, field) on the first problem found
     guarded, check_keys, check_errors_arg, check_options, episode_ranges, flatten   shared plumbing
 
-Reasons (``Skip.reason`` / ``EpisodeError.reason``), counted per reason in the build report:
+Reasons (``Skip.reason`` / ``EpisodeError.reason``, members of ``flower_data.skip_reasons.SkipReason``),
+counted per reason in the build report:
 
 * ``empty_episode``       no steps
 * ``inconsistent_length`` step fields of different lengths
@@ -27,6 +28,7 @@ from typing import Any, Literal
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, Skip
+from flower_data.skip_reasons import SkipReason
 
 Kind = Literal["tensor", "image", "text"]
 
@@ -63,8 +65,8 @@ def is_action_key(key: str) -> bool:
     return key in ("action", "actions") or key.startswith(("action/", "action_dict/", "actions/"))
 
 
-def check_frames(frames: list[bytes], spec: StepSpec) -> str | None:
-    """None if every encoded frame decodes at the declared size, else what is wrong.
+def check_frames(frames: list[bytes], spec: StepSpec) -> tuple[SkipReason, str] | None:
+    """None if every encoded frame decodes at the declared size, else (reason, detail).
 
     JPEG frames decode in draft mode (DCT-domain downscaling): every entropy-coded byte is
     still read, so truncation and corruption surface, at a fraction of a full decode."""
@@ -75,12 +77,12 @@ def check_frames(frames: list[bytes], spec: StepSpec) -> str | None:
         try:
             with Image.open(io.BytesIO(raw)) as im:
                 if im.size != (w, h):
-                    return f"wrong_shape:frame {t} is {im.size[0]}x{im.size[1]} (WxH), expected {w}x{h}"
+                    return SkipReason.WRONG_SHAPE, f"frame {t} is {im.size[0]}x{im.size[1]} (WxH), expected {w}x{h}"
                 if im.format == "JPEG":
                     im.draft("RGB", (max(1, w // 8), max(1, h // 8)))
                 im.load()
         except Exception as e:  # PIL raises many types (OSError, SyntaxError, ValueError, ...)
-            return f"undecodable_image:frame {t} does not decode ({type(e).__name__}: {e})"
+            return SkipReason.UNDECODABLE_IMAGE, f"frame {t} does not decode ({type(e).__name__}: {e})"
     return None
 
 
@@ -94,17 +96,17 @@ def check_episode(
 ) -> None:
     """Raise ``EpisodeError`` for the first problem in ``steps`` (see module docstring)."""
 
-    def fail(key: str | None, reason: str, detail: str) -> EpisodeError:
+    def fail(key: str | None, reason: SkipReason, detail: str) -> EpisodeError:
         return EpisodeError(dataset, episode_id, key, reason, detail)
 
     for key in specs:
         if key not in steps:
-            raise fail(key, "missing_key", f"declared step field {key!r} is absent; present: {sorted(steps)}")
+            raise fail(key, SkipReason.MISSING_KEY, f"declared step field {key!r} is absent; present: {sorted(steps)}")
     lengths = {k: len(v) for k, v in steps.items()}
     if not lengths or max(lengths.values()) == 0:
-        raise fail(None, "empty_episode", "the episode has no steps")
+        raise fail(None, SkipReason.EMPTY_EPISODE, "the episode has no steps")
     if len(set(lengths.values())) > 1:
-        raise fail(None, "inconsistent_length", f"step fields differ in length: {lengths}")
+        raise fail(None, SkipReason.INCONSISTENT_LENGTH, f"step fields differ in length: {lengths}")
     for key, value in steps.items():
         spec = specs.get(key)
         if spec is None:
@@ -113,27 +115,26 @@ def check_episode(
             if verify_images and spec.encoding is not None:
                 problem = check_frames(value, spec)
                 if problem is not None:
-                    reason, detail = problem.split(":", 1)
-                    raise fail(key, reason, detail)
+                    raise fail(key, *problem)
             continue
         if spec.kind == "text":
             continue
         arr = np.asarray(value)
         if spec.kind == "image":
             if arr.dtype != np.uint8:
-                raise fail(key, "wrong_dtype", f"image pixels are {arr.dtype}, expected uint8")
+                raise fail(key, SkipReason.WRONG_DTYPE, f"image pixels are {arr.dtype}, expected uint8")
         elif spec.dtype and arr.dtype != np.dtype(spec.dtype):
-            raise fail(key, "wrong_dtype", f"dtype {arr.dtype}, expected {spec.dtype}")
+            raise fail(key, SkipReason.WRONG_DTYPE, f"dtype {arr.dtype}, expected {spec.dtype}")
         elif not spec.dtype and arr.dtype.kind not in "biuf":
-            raise fail(key, "wrong_dtype", f"dtype {arr.dtype}, expected a numeric dtype")
+            raise fail(key, SkipReason.WRONG_DTYPE, f"dtype {arr.dtype}, expected a numeric dtype")
         if tuple(arr.shape[1:]) != spec.shape:
-            raise fail(key, "wrong_shape", f"per-step shape {tuple(arr.shape[1:])}, expected {spec.shape}")
+            raise fail(key, SkipReason.WRONG_SHAPE, f"per-step shape {tuple(arr.shape[1:])}, expected {spec.shape}")
         if arr.dtype.kind == "f" and not np.isfinite(arr).all():
             bad = np.argwhere(~np.isfinite(arr.reshape(len(arr), -1)))
             t = int(bad[0, 0])
             raise fail(
                 key,
-                "nan_action" if is_action_key(key) else "non_finite",
+                SkipReason.NAN_ACTION if is_action_key(key) else SkipReason.NON_FINITE,
                 f"{len(bad)} NaN/inf value(s), first at step {t}: {arr[t].tolist()}",
             )
 

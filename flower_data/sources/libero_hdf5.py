@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
+from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
     StepSpec,
     check_episode,
@@ -170,7 +171,7 @@ class LiberoHdf5Source:
                 steps[key] = np.asarray(group[key][()])
             except Exception as e:  # h5py raises OSError/KeyError/... for damaged chunks
                 raise EpisodeError(
-                    self.dataset, episode_id, key, "corrupt_record", f"unreadable: {type(e).__name__}: {e}"
+                    self.dataset, episode_id, key, SkipReason.CORRUPT_RECORD, f"unreadable: {type(e).__name__}: {e}"
                 ) from None
         if LANGUAGE_KEY in specs:  # one instruction per demo, repeated over its steps
             length = max((len(v) for v in steps.values()), default=None)

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
+from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
     StepSpec,
     check_episode,
@@ -122,17 +123,17 @@ def specs_from_features_json(path: Path) -> tuple[dict[str, StepSpec], dict[str,
 _PARSE_KEY = re.compile(r"(?:[Kk]ey|Feature|Name):? (steps/[\w/]+|\w+/[\w/]+)")
 
 
-def classify_parse_error(message: str) -> tuple[str, str | None]:
+def classify_parse_error(message: str) -> tuple[SkipReason, str | None]:
     """(reason, field) for a TF example-parsing error message."""
     m = _PARSE_KEY.search(message)
     field = m.group(1).removeprefix("steps/") if m else None
     if "required but could not be found" in message or "is required" in message:
-        return "missing_key", field
+        return SkipReason.MISSING_KEY, field
     if "Data types don't match" in message or "data type" in message.lower():
-        return "wrong_dtype", field
+        return SkipReason.WRONG_DTYPE, field
     if any(w in message.lower() for w in ("shape", "values size", "number of", "divisible")):
-        return "wrong_shape", field
-    return "corrupt_record", field
+        return SkipReason.WRONG_SHAPE, field
+    return SkipReason.CORRUPT_RECORD, field
 
 
 def _to_text(arr: np.ndarray) -> np.ndarray:
@@ -332,7 +333,7 @@ class RldsSource:
             raise EpisodeError(self.dataset, episode_id, field, reason, f"record does not parse: {e.message}") from None
         except UnicodeDecodeError as e:  # TF's error message quotes the record's bytes and is not UTF-8
             detail = f"record does not parse (not a tf.train.Example; TensorFlow's error unreadable: {e})"
-            raise EpisodeError(self.dataset, episode_id, None, "corrupt_record", detail) from None
+            raise EpisodeError(self.dataset, episode_id, None, SkipReason.CORRUPT_RECORD, detail) from None
         steps = {key: value.numpy() for key, value in flatten(ex["steps"]).items()}
         # TFDS parses an absent sequence feature as zero-length: that is a missing key, not a short field.
         lengths = {k: len(v) for k, v in steps.items()}
@@ -340,7 +341,7 @@ class RldsSource:
             for key, n in lengths.items():
                 if n == 0:
                     raise EpisodeError(
-                        self.dataset, episode_id, key, "missing_key", f"record has no values for {key!r}"
+                        self.dataset, episode_id, key, SkipReason.MISSING_KEY, f"record has no values for {key!r}"
                     )
         episode = {k: v.numpy() for k, v in flatten({k: v for k, v in ex.items() if k != "steps"}).items()}
         return steps, episode
@@ -393,13 +394,13 @@ class RldsSource:
             lost = b - local
             detail = f"{problem}; the rest of the file cannot be trusted: {lost} episode(s) of this slice lost"
             if errors == "raise":
-                raise EpisodeError(self.dataset, episode_id, None, "corrupt_record", detail)
+                raise EpisodeError(self.dataset, episode_id, None, SkipReason.CORRUPT_RECORD, detail)
             for rest in range(local, b):
                 yield Skip(
                     dataset=self.dataset,
                     index=offset + rest,
                     episode_id=f"{path.name} #{rest}",
-                    reason="corrupt_record",
+                    reason=SkipReason.CORRUPT_RECORD,
                     detail=detail,
                 )
             return

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
+from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
     StepSpec,
     check_episode,
@@ -232,7 +233,7 @@ class ZarrSource:
                         self.dataset,
                         episode_id,
                         key,
-                        "corrupt_record",
+                        SkipReason.CORRUPT_RECORD,
                         f"data/{key} chunk {chunk} (rows {first}:{stop}) is missing from the store; this "
                         f"episode's rows are {s}:{e}; zarr would read the fill value "
                         f"{self._arrays[key].fill_value!r} there. If the store was written with "
@@ -249,7 +250,7 @@ class ZarrSource:
                     self.dataset,
                     episode_id,
                     key,
-                    "corrupt_record",
+                    SkipReason.CORRUPT_RECORD,
                     f"data/{key}[{s}:{e}] unreadable: {type(err).__name__}: {err}",
                 ) from None
         if language:
