@@ -11,7 +11,7 @@ Validation is in two layers:
   Every error names the file, the entry and the field, and quotes at most a few hundred
   characters of a value. The YAML is read by a ``SafeLoader`` that refuses anchors, aliases and
   merge keys (a 1 KB "billion laughs" document expands to gigabytes), duplicate keys (YAML keeps
-  the last one silently) and nesting deeper than ``MAX_DEPTH``, naming the line.
+  the last one silently) and nesting deeper than ``strict_yaml.MAX_DEPTH``, naming the line.
 * ``check_sources`` opens each source (cheap: feature specs, no episodes) and checks that its
   path exists and that the mapped image views, proprio, language and action keys are present.
   A path whose variable is unset (``${OXE_ROOT}`` with no default) cannot be checked; the build
@@ -27,7 +27,6 @@ import hashlib
 import math
 import os
 import re
-import reprlib
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -38,6 +37,7 @@ import yaml
 
 from flower_data.action_spaces import ActionSpaceRegistry, space_from_manifest
 from flower_data.standardize import TRANSFORMS, resolve_options
+from flower_data.strict_yaml import StrictLoader, YamlRefused, clip, show
 
 #: Canonical camera roles (Octo's convention); a manifest maps each to a source key.
 VIEWS: tuple[str, ...] = ("primary", "secondary", "wrist")
@@ -77,94 +77,11 @@ IMAGE_RANGE = (16, 2048)
 MAX_CONTROL_HZ = 1000.0
 #: Dimensions of a manifest's action space (the built-ins have 7 to 14).
 DIM_RANGE = (1, 256)
-#: Deepest nesting of YAML collections (a manifest needs 6).
-MAX_DEPTH = 32
 _VAR_RE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
 class ManifestError(ValueError):
     """A manifest that cannot be used; the message names file, entry and field."""
-
-
-# repr with caps on string, int and collection sizes and on depth: a quoted value never grows
-# with the input (reprlib stops walking a container at the cap, it does not repr it whole).
-_REPR = reprlib.Repr()
-_REPR.maxstring = _REPR.maxother = 160
-_REPR.maxlong = 40
-_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8
-_REPR.maxlevel = 3
-
-
-def _show(value: Any) -> str:
-    """``repr(value)`` for an error message, at most about 200 characters whatever the value."""
-    if isinstance(value, str) and len(value) > 160:
-        return f"{value[:160]!r}... ({len(value)} chars)"
-    text = _REPR.repr(value)
-    return text if len(text) <= 200 else f"{text[:200]}..."
-
-
-def _clip(message: str, limit: int = 1000) -> str:
-    """An error message from elsewhere (YAML, action spaces, transforms), cut to ``limit``."""
-    return message if len(message) <= limit else f"{message[:limit]}... ({len(message)} chars)"
-
-
-class _Refused(Exception):
-    """A YAML construct a manifest may not use, at ``line`` (1-based)."""
-
-    def __init__(self, mark: Any, text: str) -> None:
-        super().__init__(text)
-        self.line, self.text = mark.line + 1, text
-
-
-class _ManifestLoader(yaml.SafeLoader):
-    """``yaml.safe_load``'s loader, refusing anchors and aliases (billion laughs), merge keys,
-    duplicate keys and nesting deeper than ``MAX_DEPTH`` (the composer recurses per level)."""
-
-    def __init__(self, stream: Any) -> None:
-        super().__init__(stream)
-        self._depth = 0
-
-    def compose_node(self, parent: Any, index: Any) -> Any:
-        event = self.peek_event()
-        if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
-            raise _Refused(
-                event.start_mark,
-                "YAML anchors and aliases ('&name', '*name') are not allowed in a manifest; write each value out",
-            )
-        if not isinstance(event, yaml.MappingStartEvent | yaml.SequenceStartEvent):
-            return super().compose_node(parent, index)
-        if self._depth >= MAX_DEPTH:
-            raise _Refused(event.start_mark, f"values nested deeper than {MAX_DEPTH} levels")
-        self._depth += 1
-        try:
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
-
-    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
-        seen: dict[Any, int] = {}
-        for key_node, _ in node.value:
-            line = key_node.start_mark.line + 1
-            if key_node.tag == "tag:yaml.org,2002:merge":
-                raise _Refused(key_node.start_mark, "YAML merge keys ('<<') are not allowed in a manifest")
-            key = self.construct_object(key_node, deep=True)
-            try:
-                first = seen.get(key)
-            except TypeError:  # an unhashable key: the constructor below says so
-                continue
-            if first is not None:
-                raise _Refused(key_node.start_mark, f"duplicate key {_show(key)} (first at line {first})")
-            seen[key] = line
-        return super().construct_mapping(node, deep)
-
-    def construct_yaml_int(self, node: Any) -> Any:
-        try:
-            return super().construct_yaml_int(node)
-        except ValueError as e:  # more digits than Python converts (sys.get_int_max_str_digits)
-            raise _Refused(node.start_mark, f"integer cannot be read: {_clip(str(e), 200)}") from None
-
-
-_ManifestLoader.add_constructor("tag:yaml.org,2002:int", _ManifestLoader.construct_yaml_int)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -277,14 +194,14 @@ def _number(value: Any, where: str, what: str, lo: float, hi: float, *, lo_open:
     """A finite number in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``), as float."""
     bound = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ManifestError(f"{where}: field {what!r} must be a positive finite number in {bound}, got {_show(value)}")
+        raise ManifestError(f"{where}: field {what!r} must be a positive finite number in {bound}, got {show(value)}")
     # Compared before any float(): an int of 400 digits does not convert.
     if (
         (isinstance(value, float) and not math.isfinite(value))
         or not (lo < value if lo_open else lo <= value)
         or value > hi
     ):
-        raise ManifestError(f"{where}: field {what!r} must be a positive finite number in {bound}, got {_show(value)}")
+        raise ManifestError(f"{where}: field {what!r} must be a positive finite number in {bound}, got {show(value)}")
     return float(value)
 
 
@@ -292,21 +209,21 @@ def _integer(value: Any, where: str, what: str, lo: int, hi: int, bound: str = "
     """An int (not a bool, not a float) in ``[lo, hi]``; ``bound`` says so in the error."""
     if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
         raise ManifestError(
-            f"{where}: field {what!r} must be an integer {bound or f'in [{lo}, {hi}]'}, got {_show(value)}"
+            f"{where}: field {what!r} must be an integer {bound or f'in [{lo}, {hi}]'}, got {show(value)}"
         )
     return value
 
 
 def _string(value: Any, where: str, what: str) -> str:
     if not isinstance(value, str) or not value:
-        raise ManifestError(f"{where}: field {what!r} must be a non-empty string, got {_show(value)}")
+        raise ManifestError(f"{where}: field {what!r} must be a non-empty string, got {show(value)}")
     return value
 
 
 def _name(value: Any, where: str, what: str) -> str:
     """A dataset or action-space name: letters, digits, '_' and '-', at most ``MAX_NAME``."""
     if not isinstance(value, str) or not _NAME_RE.fullmatch(value):
-        raise ManifestError(f"{where}: field {what!r} may hold only letters, digits, '_' and '-', got {_show(value)}")
+        raise ManifestError(f"{where}: field {what!r} may hold only letters, digits, '_' and '-', got {show(value)}")
     if len(value) > MAX_NAME:
         raise ManifestError(f"{where}: field {what!r} must be at most {MAX_NAME} characters, got {len(value)}")
     return value
@@ -318,13 +235,13 @@ def _parse_source(raw: Any, where: str, env: Mapping[str, str]) -> SourceSpec:
     unknown = set(raw) - _SOURCE_KEYS
     if unknown:
         raise ManifestError(
-            f"{where}: field 'source': unknown key(s) {_show(sorted(unknown, key=str))}; allowed {sorted(_SOURCE_KEYS)}"
+            f"{where}: field 'source': unknown key(s) {show(sorted(unknown, key=str))}; allowed {sorted(_SOURCE_KEYS)}"
         )
     fmt = _string(raw.get("format"), where, "source.format")
     formats = _known_formats()
     if fmt not in formats:
         raise ManifestError(
-            f"{where}: field 'source.format': unknown source format {_show(fmt)}; known {sorted(formats)}"
+            f"{where}: field 'source.format': unknown source format {show(fmt)}; known {sorted(formats)}"
         )
     path, missing = interpolate(_string(raw.get("path"), where, "source.path"), env)
     if not missing and not os.path.isabs(path):
@@ -342,10 +259,10 @@ def _parse_entry(raw: Any, i: int, file: str, env: Mapping[str, str], spaces: Ac
     if not isinstance(raw, Mapping):
         raise ManifestError(f"{where0}: each dataset must be a mapping, got {type(raw).__name__}")
     name = raw.get("name")
-    where = f"{file}: dataset {_show(name)}" if isinstance(name, str) else where0
+    where = f"{file}: dataset {show(name)}" if isinstance(name, str) else where0
     unknown = set(raw) - _ENTRY_KEYS
     if unknown:
-        raise ManifestError(f"{where}: unknown key(s) {_show(sorted(unknown, key=str))}; allowed {sorted(_ENTRY_KEYS)}")
+        raise ManifestError(f"{where}: unknown key(s) {show(sorted(unknown, key=str))}; allowed {sorted(_ENTRY_KEYS)}")
     for key in _REQUIRED_ENTRY_KEYS:
         if key not in raw:
             raise ManifestError(f"{where}: field {key!r} is required")
@@ -359,21 +276,21 @@ def _parse_entry(raw: Any, i: int, file: str, env: Mapping[str, str], spaces: Ac
     space = _string(raw["action_space"], where, "action_space")
     if space not in spaces:
         raise ManifestError(
-            f"{where}: field 'action_space': unknown action space {_show(space)}; known {_show(sorted(spaces))}"
+            f"{where}: field 'action_space': unknown action space {show(space)}; known {show(sorted(spaces))}"
         )
     transform = raw.get("standardize")
     if transform is not None:
         transform = _string(transform, where, "standardize")
         if transform not in TRANSFORMS:
             raise ManifestError(
-                f"{where}: field 'standardize': unknown transform {_show(transform)}; known {sorted(TRANSFORMS)}"
+                f"{where}: field 'standardize': unknown transform {show(transform)}; known {sorted(TRANSFORMS)}"
             )
     images = raw["images"]
     if not isinstance(images, Mapping) or not images:
         raise ManifestError(f"{where}: field 'images' must map at least one view ({list(VIEWS)}) to a source key")
     for view, key in images.items():
         if view not in VIEWS:
-            raise ManifestError(f"{where}: field 'images': unknown image view {_show(view)}; known {list(VIEWS)}")
+            raise ManifestError(f"{where}: field 'images': unknown image view {show(view)}; known {list(VIEWS)}")
         _string(key, where, f"images.{view}")
     if "primary" not in images:
         raise ManifestError(f"{where}: field 'images': the 'primary' view is required")
@@ -412,18 +329,18 @@ def load_manifest(
     if data_root is not None:
         env["DATA_ROOT"] = data_root
     try:
-        # A SafeLoader subclass: safe_load's constructors, minus what _ManifestLoader refuses.
-        raw = yaml.load(data, Loader=_ManifestLoader)
-    except _Refused as e:
+        # A SafeLoader subclass: safe_load's constructors, minus what StrictLoader refuses.
+        raw = yaml.load(data, Loader=StrictLoader)
+    except YamlRefused as e:
         raise ManifestError(f"{file}: line {e.line}: {e.text}") from None
     except yaml.YAMLError as e:
-        raise ManifestError(f"{file}: not valid YAML: {_clip(str(e))}") from None
+        raise ManifestError(f"{file}: not valid YAML: {clip(str(e))}") from None
     if not isinstance(raw, Mapping):
         raise ManifestError(f"{file}: a manifest must be a mapping with keys {sorted(_TOP_KEYS)}")
     unknown = set(raw) - _TOP_KEYS
     if unknown:
         raise ManifestError(
-            f"{file}: unknown top-level key(s) {_show(sorted(unknown, key=str))}; allowed {sorted(_TOP_KEYS)}"
+            f"{file}: unknown top-level key(s) {show(sorted(unknown, key=str))}; allowed {sorted(_TOP_KEYS)}"
         )
     name = _string(raw.get("name"), file, "name")
     chunk = _integer(raw.get("chunk_length", 20), file, "chunk_length", *CHUNK_RANGE)
@@ -435,7 +352,7 @@ def load_manifest(
         or not all(isinstance(s, int) and not isinstance(s, bool) and lo <= s <= hi for s in size)
     ):
         raise ManifestError(
-            f"{file}: field 'image_size' must be [height, width], integers in [{lo}, {hi}], got {_show(size)}"
+            f"{file}: field 'image_size' must be [height, width], integers in [{lo}, {hi}], got {show(size)}"
         )
     seed = _integer(raw.get("seed", 0), file, "seed", 0, SEED_LIMIT - 1, "with 0 <= seed < 2**32")
     extra = raw.get("action_spaces", {}) or {}
@@ -448,7 +365,7 @@ def load_manifest(
     try:
         spaces = ActionSpaceRegistry({k: space_from_manifest(k, v, f"{file}: action_spaces") for k, v in extra.items()})
     except ValueError as e:
-        raise ManifestError(_clip(str(e))) from None
+        raise ManifestError(clip(str(e))) from None
     entries_raw = raw.get("datasets")
     if not isinstance(entries_raw, list) or not entries_raw:
         raise ManifestError(f"{file}: field 'datasets' must be a non-empty list of dataset entries")
@@ -468,7 +385,7 @@ def load_manifest(
         try:
             resolve_options(d, TRANSFORMS[d.standardize] if d.standardize else None)
         except ValueError as e:
-            raise ManifestError(f"{file}: field 'transform_options': {_clip(str(e))}") from None
+            raise ManifestError(f"{file}: field 'transform_options': {clip(str(e))}") from None
     return Manifest(
         name=name,
         path=file,
@@ -504,7 +421,7 @@ def check_sources(manifest: Manifest, *, allow_unresolved: bool = False) -> list
         except ManifestError:
             raise
         except Exception as e:  # a reader's own error, given the manifest's context
-            raise ManifestError(f"{where}: field 'source': cannot open {d.source.path!r}: {_clip(str(e))}") from None
+            raise ManifestError(f"{where}: field 'source': cannot open {d.source.path!r}: {clip(str(e))}") from None
         wanted = {f"images.{v}": k for v, k in d.images.items()}
         wanted["language"] = d.language
         if d.proprio:

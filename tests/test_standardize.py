@@ -11,16 +11,8 @@ import pytest
 from flower_data.action_spaces import BUILTIN_SPACES
 from flower_data.episode import EpisodeError, RawEpisode
 from flower_data.manifest import DatasetEntry, SourceSpec
-from flower_data.standardize import (
-    CMU_PLAY_FUSION_RAW_DIMS,
-    TRANSFORMS,
-    binarize_gripper,
-    cmu_play_fusion_sources,
-    quat_to_rpy,
-    rel2abs_gripper,
-    standardize,
-    wrap_angle,
-)
+from flower_data.robot_math import binarize_gripper, quat_to_rpy, rel2abs_gripper, wrap_angle
+from flower_data.standardize import CMU_PLAY_FUSION_RAW_DIMS, TRANSFORMS, cmu_play_fusion_sources, standardize
 
 EEF = BUILTIN_SPACES["eef_delta"]
 JOINT = BUILTIN_SPACES["joint_pos"]
