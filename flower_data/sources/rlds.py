@@ -14,7 +14,7 @@ keys) only those step fields are read and returned (the build's statistics pass 
 dataset's eleven). Episode fields (metadata) are always read.
 
 Two parses, one answer. TFDS's ``deserialize_example`` pays TensorFlow op dispatch from Python per
-feature and episode (a reshape and often a cast, about 0.1 ms each, more than the parse), so by
+feature and episode (a reshape and often a cast, costing more than the parse itself), so by
 default a record is read straight from its ``tf.train.Example`` protobuf (``rlds_fast``), which
 returns exactly what TFDS's parse returns: same keys in the same order, dtypes, shapes, values.
 It covers plain tensors, scalars, text and image bytes, per step or per episode; a dataset with any
@@ -188,9 +188,9 @@ def _records(tf: Any, path: Path, start: int) -> Iterator[bytes]:
     """The serialized records of one TFRecord file from record ``start`` on. Errors (a missing,
     damaged or cut file) surface at the first ``next`` that meets them, as with ``tf.data``.
 
-    TensorFlow's random-access reader from the record's offset (``_offset_of``), as fast per record
-    as its plain iterator (0.23 ms per 420 kB libero record, both) and far cheaper to open than a
-    ``tf.data.TFRecordDataset`` (whose setup costs about 12 ms of CPU per file, task and pass).
+    TensorFlow's random-access reader from the record's offset (``_offset_of``): as fast per record
+    as its plain iterator, and far cheaper to open than a ``tf.data.TFRecordDataset`` per file,
+    task and pass (benchmarks/RESULTS.md, "Build").
     Where a TensorFlow lacks that reader: its v1 record iterator, reading and dropping the records
     before ``start``."""
     reader = _random_reader(path)

@@ -5,7 +5,7 @@
 
 ``RldsSource`` parses a record with TFDS's ``FeaturesDict.deserialize_example``: that runs
 ``tf.io.parse_single_example`` and then a reshape and often a cast per feature, each a TensorFlow
-op dispatched from Python (about 0.1 ms per feature and episode, more than the parse itself).
+op dispatched from Python, costing more per feature and episode than the parse itself.
 This module returns what that parse returns (``value.numpy()`` of each feature: same keys in the
 same order, dtypes, shapes and values) without TensorFlow, for the feature types whose
 serialization it mirrors exactly (TFDS ``example_serializer`` / ``example_parser``):
