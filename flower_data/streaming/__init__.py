@@ -1,12 +1,18 @@
-"""flower_data.streaming: the weighted streaming mixture loader over a soup's shards.
+"""flower_data.streaming: the weighted streaming mixture loader over a soup's shards (needs torch: the ``train`` extra).
 
 Stages (one module each)::
 
     mixing.py     which dataset each sample slot draws from   (pure: seed, rank, sample counter)
     partition.py  which samples each (rank, worker) stream reads, in which order (pure: positions)
-    reader.py     raw tar members of shard runs, local / http(s) / cached, checked against soup.json's
-                  SHA-256, every remote read bounded in time, faults as markers
-    decode.py     decode, augment, collate rows into the batch contract
+    reader.py     the shard source: raw samples of shard runs, local / http(s) (curl) / cached, checked
+                  against soup.json's SHA-256, every remote read bounded in time, faults as markers
+                  (tar parsing: flower_data.shards.iter_tar)
+    decode.py     raw sample -> ShardSample (flower_data.shards.decode_sample), the value contract,
+                  JPEG decode and the image planes
+    augment.py    the training augmentation of one image
+    batch.py      the batch contract (Batch), its one buffer, rows filled in place, the worker's
+                  buffer ring and the main process's copy
+    config.py     LoaderConfig
     loader.py     SoupStream (one stream) and FlowerLoader (a rank's iterator, state, stats)
 
 The public entry is :func:`make_loader`; docs/streaming.md states the semantics exactly.
@@ -14,12 +20,15 @@ The public entry is :func:`make_loader`; docs/streaming.md states the semantics 
 
 from __future__ import annotations
 
-from flower_data.streaming.decode import prompt
-from flower_data.streaming.loader import FlowerLoader, LoaderConfig, SoupStream, make_loader
+from flower_data.streaming.batch import BATCH_KEYS, Batch, prompt
+from flower_data.streaming.config import LoaderConfig
+from flower_data.streaming.loader import FlowerLoader, SoupStream, make_loader
 from flower_data.streaming.mixing import batch_choices, mix_choices
 from flower_data.streaming.partition import DatasetPartition, stream_slice, worker_batches
 
 __all__ = [
+    "BATCH_KEYS",
+    "Batch",
     "DatasetPartition",
     "FlowerLoader",
     "LoaderConfig",

@@ -5,42 +5,50 @@ the rank's batches ``b`` with ``b % K == l`` and is a pure function of (seed, ra
 l, its per-dataset positions). Every batch carries the positions of the stream that made it, so
 the main process knows, after each batch it hands out, where every stream stands: that is the
 whole resume state (see docs/streaming.md).
+
+The batch contract, its buffers and the worker's buffer ring are in batch.py; the configuration
+in config.py.
 """
 
 from __future__ import annotations
 
 import logging
-import multiprocessing
 from collections import deque
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import replace
+from typing import Any, cast
 
 import numpy as np
 import torch
 import torch.utils.data
 
+from flower_data.shards import RawSample
 from flower_data.soup import SoupDataset, SoupIndex, load_soup
-from flower_data.streaming.decode import (
+from flower_data.streaming.batch import (
+    Batch,
+    BufferRing,
     Layout,
-    SampleError,
-    ValueBounds,
-    bad_rows,
     batch_nbytes,
-    bound_table,
-    check_values,
     empty_batch,
     fill_row,
     finish_batch,
-    new_storage,
     own_batch,
+    release_array,
+)
+from flower_data.streaming.config import LoaderConfig
+from flower_data.streaming.decode import (
+    SampleError,
+    ValueBounds,
+    bad_rows,
+    bound_table,
+    check_values,
     parse_sample,
     row_fault,
     value_bounds,
 )
 from flower_data.streaming.mixing import batch_choices
 from flower_data.streaming.partition import DatasetPartition, Window, elastic_position, worker_batches
-from flower_data.streaming.reader import Missing, RawSample, ShardCache, ShardReader, ShardRef
+from flower_data.streaming.reader import Missing, ShardCache, ShardReader, ShardRef
 
 log = logging.getLogger("flower_data.streaming")
 
@@ -56,64 +64,11 @@ def _warn_once(url: str, message: str) -> None:
         log.warning("%s (further faults in this shard are counted, not logged)", message)
 
 
-@dataclass(frozen=True, kw_only=True)
-class LoaderConfig:
-    """Everything that fixes a rank's batch sequence, plus how to reach the shards."""
+class StreamedBatch(Batch, total=False):
+    """A batch on its way from a :class:`SoupStream` to :class:`FlowerLoader`, which pops ``_stream``."""
 
-    batch_size: int
-    """Samples per batch on this rank."""
-    rank: int
-    """This process's rank (accelerator.process_index)."""
-    world_size: int
-    """Number of ranks (accelerator.num_processes)."""
-    num_workers: int
-    """DataLoader worker processes; 0 reads in the main process. Fixes streams_per_rank = max(1, it)."""
-    seed: int
-    """Seed of mixing, shard order, shuffle windows and augmentation."""
-    train: bool
-    """Augmentation on (training) or off (evaluation)."""
-    shuffle_buffer: int
-    """Shuffle window: samples held per dataset per stream."""
-    views: tuple[str, ...]
-    """Image views in every batch."""
-    cache_dir: str | None
-    """Where whole remote shards are cached (None: stream them)."""
-    cache_limit_bytes: int | None
-    """Size limit of the cache (least recently used shards are evicted); None = unlimited."""
-    retries: int
-    """Attempts per remote shard read before its samples are skipped (connection_error, http_error, ...)."""
-    retry_delay: float
-    """Seconds before the first retry (doubling after each)."""
-    prefetch_factor: int
-    """Batches each worker prepares ahead."""
-    pin_memory: bool
-    """Pin batch memory (for GPU transfer)."""
-    verify: bool = True
-    """Check every shard against the index's SHA-256 (checksum_mismatch) and every sample's values
-    against the contract (bad_values); docs/streaming.md, Integrity, says when and what it costs."""
-    stall_timeout_s: int = 30
-    """Seconds a remote read may go without a byte (or stay below 1 KiB/s) before it is aborted,
-    then retried, then skipped as connection_error."""
-
-    def __post_init__(self) -> None:
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-        if self.world_size < 1 or not 0 <= self.rank < self.world_size:
-            raise ValueError(f"need 0 <= rank < world_size, got rank={self.rank} world_size={self.world_size}")
-        if self.num_workers < 0:
-            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
-        if self.shuffle_buffer < 1:
-            raise ValueError(f"shuffle_buffer must be >= 1, got {self.shuffle_buffer}")
-        if not self.views:
-            raise ValueError("views must name at least one image view, e.g. ('primary',)")
-        if self.retries < 1:
-            raise ValueError(f"retries must be >= 1, got {self.retries}")
-        if not isinstance(self.stall_timeout_s, int) or self.stall_timeout_s < 1:
-            raise ValueError(f"stall_timeout_s must be a whole number of seconds >= 1, got {self.stall_timeout_s!r}")
-
-    @property
-    def streams_per_rank(self) -> int:
-        return max(1, self.num_workers)
+    _stream: dict[str, Any]
+    """logical stream, batch number, positions after the batch, fault counts, ring slot."""
 
 
 def _layout(soup: SoupIndex, cfg: LoaderConfig) -> Layout:
@@ -180,54 +135,12 @@ class _Cursor:
         return self._slots[slot], self._slot_urls[slot]
 
 
-class _BufferRing:
-    """A worker's batch buffers in shared memory, each refilled only after the main process has
-    copied its last batch out and said so in ``released`` (one counter per worker and slot).
-
-    Why not a fresh buffer per batch: the pages of a new shared-memory buffer are allocated and
-    zeroed on first touch, 2.4 ms per 4.8 MB batch (32 x 224x224 RGB; 74 us per sample, measured),
-    about a seventh of what a worker spends per batch. A refilled buffer costs none of that, and
-    copying the batch out in the main process (one memcpy) is cheaper than those faults. torch's
-    DataLoader has no such reuse: it cannot know when the consumer is done with a tensor. Here the
-    main process does (:meth:`FlowerLoader._consume` copies every batch before handing it on). When
-    every slot is still in flight, the batch gets a fresh buffer outside the ring (slot -1)."""
-
-    def __init__(self, released: Any, worker: int, size: int, nbytes: int):
-        self.released, self.size, self.nbytes = released, size, nbytes
-        self.base = worker * size
-        self.buffers: list[torch.Tensor] = []
-        self.sent: list[int] = []  # batch number last handed out in each slot
-
-    def take(self, batch: int) -> tuple[int, torch.Tensor]:
-        """(slot, buffer) for ``batch``."""
-        with self.released.get_lock():  # the lock orders the main process's copy before our refill
-            done = self.released[self.base : self.base + len(self.buffers)]
-        for slot, (sent, rel) in enumerate(zip(self.sent, done, strict=True)):
-            if sent == rel:
-                self.sent[slot] = batch
-                return slot, self.buffers[slot]
-        buf = new_storage(self.nbytes, True)
-        if len(self.buffers) == self.size:
-            return -1, buf
-        self.buffers.append(buf)
-        self.sent.append(batch)
-        return len(self.buffers) - 1, buf
-
-
-def release_array(num_workers: int, ring: int) -> Any:
-    """Shared counters, one per worker and ring slot: the batch number whose buffer the main process
-    has finished with (-1: none yet). multiprocessing's default context, as the DataLoader's."""
-    arr = multiprocessing.get_context().Array("q", num_workers * ring)
-    arr[:] = [-1] * (num_workers * ring)
-    return arr
-
-
 class SoupStream(torch.utils.data.IterableDataset):
     """The batches of one rank, as a torch IterableDataset (each DataLoader worker plays one logical stream).
 
     ``positions[l][d]``: logical stream ``l``'s position on dataset ``d`` when the loader starts at
-    ``start_batch``. Yields batch dicts (the DESIGN.md contract) with an extra ``_stream`` entry
-    (logical stream, batch number, positions after the batch, fault counts) for :class:`FlowerLoader`.
+    ``start_batch``. Yields :class:`~flower_data.streaming.batch.Batch` es with an extra ``_stream``
+    entry (logical stream, batch number, positions after the batch, fault counts) for :class:`FlowerLoader`.
     """
 
     def __init__(self, soup: SoupIndex, cfg: LoaderConfig, *, start_batch: int, positions: Sequence[Sequence[int]]):
@@ -236,11 +149,11 @@ class SoupStream(torch.utils.data.IterableDataset):
         self.positions = [list(p) for p in positions]
         self.faults: list[dict[str, int]] = [{} for _ in positions]
         self.released: Any = None
-        """Set by FlowerLoader for worker processes: the counters of :class:`_BufferRing` (None: no reuse)."""
+        """Set by FlowerLoader for worker processes: the counters of :class:`~flower_data.streaming.batch.BufferRing` (None: no reuse)."""
         self.ring = 0
         """Buffers per worker in the ring."""
 
-    def __iter__(self) -> Iterator[dict[str, Any]]:
+    def __iter__(self) -> Iterator[StreamedBatch]:
         info = torch.utils.data.get_worker_info()
         worker, num = (0, 1) if info is None else (info.id, info.num_workers)
         k = self.cfg.streams_per_rank
@@ -248,7 +161,7 @@ class SoupStream(torch.utils.data.IterableDataset):
         logical, first = worker_batches(start_batch=self.start_batch, num_workers=k, worker=worker)
         return self._batches(logical, first)
 
-    def _batches(self, logical: int, first: int) -> Iterator[dict[str, Any]]:
+    def _batches(self, logical: int, first: int) -> Iterator[StreamedBatch]:
         soup, cfg = self.soup, self.cfg
         k = cfg.streams_per_rank
         layout = _layout(soup, cfg)
@@ -272,7 +185,7 @@ class SoupStream(torch.utils.data.IterableDataset):
         shared = torch.utils.data.get_worker_info() is not None  # batches go to the main process
         ring = None
         if shared and self.released is not None:
-            ring = _BufferRing(self.released, logical, self.ring, batch_nbytes(layout, cfg.batch_size))
+            ring = BufferRing(self.released, logical, self.ring, batch_nbytes(layout, cfg.batch_size))
         b = first
         while True:
             slot, buffer = ring.take(b) if ring is not None else (-1, None)
@@ -298,7 +211,7 @@ class SoupStream(torch.utils.data.IterableDataset):
                     faults[e.reason] = faults.get(e.reason, 0) + 1
                     _warn_once(urls[j], f"skipping bad sample in {urls[j]}: {e}")
                     self._fill(arr, j, d, cursors[d], faults, layout, rngs[j], space_index[d], ds, bounds[d])
-            batch = finish_batch(arr)
+            batch = cast(StreamedBatch, finish_batch(arr))
             batch["_stream"] = {
                 "logical": logical,
                 "batch": b,
@@ -376,13 +289,13 @@ class FlowerLoader:
         self._ring = cfg.prefetch_factor + 2
         self._slots: deque[int] = deque(maxlen=64)  # ring slots of the latest batches (-1: outside it), for tests
 
-    def __iter__(self) -> Iterator[dict[str, Any]]:
+    def __iter__(self) -> Iterator[Batch]:
         self._active = None  # shuts an earlier iteration's workers down
         stream = SoupStream(self.soup, self.cfg, start_batch=self._batches, positions=self._positions)
         stream.faults = [dict(f) for f in self._faults]
         released = None
         if self.cfg.num_workers == 0:
-            it: Iterator[dict[str, Any]] = iter(stream)
+            it: Iterator[StreamedBatch] = iter(stream)
         else:
             stream.ring = self._ring  # in flight: prefetched, queued, being copied
             stream.released = released = release_array(self.cfg.num_workers, stream.ring)
@@ -398,7 +311,7 @@ class FlowerLoader:
         self._active = it
         return self._consume(it, released)
 
-    def _consume(self, it: Iterator[dict[str, Any]], released: Any) -> Iterator[dict[str, Any]]:
+    def _consume(self, it: Iterator[StreamedBatch], released: Any) -> Iterator[Batch]:
         mapped: dict[tuple[int, int], Any] = {}  # (worker, slot) -> its buffer's storage, mapped here
         for batch in it:
             if self._active is not it:
@@ -410,7 +323,7 @@ class FlowerLoader:
                 if not batch["actions"].is_pinned():
                     # Holding the received storage keeps its mapping (torch's rebuild finds it in its
                     # cache when the worker sends the buffer again): a fresh mapping faults every page
-                    # in again as the copy reads it (about 30 us per sample of main-process CPU, measured).
+                    # in again as the copy reads it.
                     mapped[info["logical"], info["slot"]] = batch["actions"].untyped_storage()
                     batch = own_batch(batch)
                 with released.get_lock():

@@ -1,8 +1,9 @@
-"""Reading raw samples (member name -> bytes) out of shards, local or remote, with fault handling.
+"""The shard source: raw samples of shard runs, local, cached or remote (curl), with fault handling.
 
 Nothing here decodes a sample: a reader hands back the tar members of consecutive samples of one
-shard. Faults become :class:`Missing` markers with a reason instead of exceptions, so a stream can
-count them and go on:
+shard, as :func:`flower_data.shards.iter_tar` (the format's one tar reader) parses them. Faults
+become :class:`Missing` markers with a reason instead of exceptions, so a stream can count them and
+go on:
 
 * ``missing_shard``: a local shard file that does not exist or cannot be opened;
 * ``connection_error``: a remote shard whose server could not be reached (refused, name not
@@ -41,19 +42,17 @@ import logging
 import os
 import select
 import subprocess
-import tarfile
 import time
 import uuid
-import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-log = logging.getLogger("flower_data.streaming")
+from flower_data.shards import RawSample, ShardTarError, iter_tar, sha256_stream
+from flower_data.skip_reasons import SkipReason
 
-RawSample = dict[str, bytes]
-"""Tar members of one sample without the key prefix (``"primary.jpg"`` -> bytes), plus ``__key__``."""
+log = logging.getLogger("flower_data.streaming")
 
 STALL_BYTES_PER_S = 1024
 """A remote read slower than this for ``stall_timeout_s`` seconds is aborted (curl ``--speed-limit``)."""
@@ -69,7 +68,7 @@ _CONNECTION_EXITS = frozenset({5, 6, 7, 18, 28, 35, 52, 55, 56})
 class Missing:
     """A sample slot that could not be read."""
 
-    reason: str
+    reason: SkipReason
     """``missing_shard``, ``connection_error``, ``http_error``, ``checksum_mismatch`` or ``truncated_tar``."""
 
 
@@ -92,7 +91,7 @@ class ShardRef:
 class ReadFault(OSError):
     """A shard read that failed for a known reason (``reason`` is the stats counter)."""
 
-    def __init__(self, message: str, reason: str):
+    def __init__(self, message: str, reason: SkipReason):
         super().__init__(message)
         self.reason = reason
 
@@ -136,7 +135,9 @@ class CurlStream:
         ready, _, _ = select.select([self._fd], [], [], self.stall_timeout_s)
         if not ready:
             self._proc.kill()
-            raise ReadFault(f"{self.url}: no data for {self.stall_timeout_s} s, gave up (stalled)", "connection_error")
+            raise ReadFault(
+                f"{self.url}: no data for {self.stall_timeout_s} s, gave up (stalled)", SkipReason.CONNECTION_ERROR
+            )
         chunk = os.read(self._fd, 1 << 16)
         if chunk:
             self._buf += chunk
@@ -146,7 +147,7 @@ class CurlStream:
         if status != 0:
             err = self._proc.stderr.read() if self._proc.stderr else b""
             msg = err.decode("utf-8", "replace").strip() or "curl failed"
-            reason = "connection_error" if status in _CONNECTION_EXITS else "http_error"
+            reason = SkipReason.CONNECTION_ERROR if status in _CONNECTION_EXITS else SkipReason.HTTP_ERROR
             raise ReadFault(f"{self.url}: {msg} (curl exit {status})", reason)
 
     def close(self) -> None:
@@ -198,17 +199,8 @@ def _mismatch(ref: ShardRef, size: int, digest: str | None) -> ReadFault:
     return ReadFault(
         f"{ref.url}: not the shard the soup index names (got {got}; index: {ref.bytes} bytes, "
         f"sha256 {ref.sha256[:12]}...)",
-        "checksum_mismatch",
+        SkipReason.CHECKSUM_MISMATCH,
     )
-
-
-def _hash_file(f: IO[bytes]) -> str:
-    h = hashlib.sha256()
-    buf = bytearray(1 << 20)
-    view = memoryview(buf)
-    while n := f.readinto(buf):  # type: ignore[attr-defined]
-        h.update(view[:n])
-    return h.hexdigest()
 
 
 # SHA-256 of the files this process hashed, by (path, device, inode, size[, mtime_ns]): a file is
@@ -234,137 +226,10 @@ def verify_file(f: IO[bytes], path: str, ref: ShardRef, *, mtime: bool = True) -
     key = _file_key(path, st, mtime=mtime)
     digest = _file_digests.get(key)
     if digest is None:
-        digest = _file_digests[key] = _hash_file(f)
+        digest = _file_digests[key] = sha256_stream(f)
         f.seek(0)
     if digest != ref.sha256:
         raise _mismatch(ref, st.st_size, digest)
-
-
-_ZERO_BLOCK = b"\0" * 512
-
-
-def _read_exact(stream: IO[bytes], n: int) -> bytes:
-    data = stream.read(n)
-    if len(data) == n or not data:
-        return data
-    parts = [data]
-    got = len(data)
-    while got < n:  # pipes return short reads
-        more = stream.read(n - got)
-        if not more:
-            break
-        parts.append(more)
-        got += len(more)
-    return b"".join(parts)
-
-
-def _read_member(stream: IO[bytes], size: int) -> bytes:
-    pad = -size % 512
-    data = _read_exact(stream, size + pad)  # one read with the padding (a cut padding is found at the next header)
-    if len(data) < size:
-        raise tarfile.ReadError(f"tar member ends after {len(data)} of {size} bytes")
-    return data[:size] if pad else data
-
-
-def _header_field(block: bytes, a: int, b: int) -> bytes:
-    return block[a:b].split(b"\0", 1)[0]
-
-
-def _header_sum(block: bytes) -> int:
-    """The tar checksum of a header: the unsigned sum of its bytes, the checksum field counted as spaces.
-
-    zlib's Adler-32 starts with ``A = 1 + sum(bytes) mod 65521``, which is the exact sum for runs
-    of at most 256 bytes (256 * 255 < 65521); three C calls cost a fifth of ``sum()`` over the
-    block, which was a third of the reader's time (a header per member)."""
-    return (
-        (zlib.adler32(block[:148]) & 0xFFFF)
-        + (zlib.adler32(block[156:356]) & 0xFFFF)
-        + (zlib.adler32(block[356:512]) & 0xFFFF)
-        - 3
-        + 8 * 32
-    )
-
-
-def iter_tar(stream: IO[bytes]) -> Iterator[RawSample]:
-    """Samples of a WebDataset tar in file order (members grouped by the key before the first dot).
-
-    A small USTAR reader (regular files, GNU long names and pax ``path`` records), written by hand
-    because the field's readers all go through ``tarfile``: webdataset's ``tar_file_iterator`` +
-    ``group_by_keys`` take 140 us of CPU per sample on the build job's shards (five members), this
-    reader 16 us; swapped into the loader, webdataset's iteration raised the whole per-sample cost
-    from 358 to 534 us (1.5x; with the earlier shards' per-member pax headers 421 to 673 us;
-    benchmarks/RESULTS.md, Loader).
-    It also knows, at damage, whether the sample in hand is complete (``group_by_keys`` cannot).
-
-    A damaged header (checksum), a member that ends early or a cut archive raise
-    :class:`tarfile.ReadError`. The sample in hand at the damage is yielded first only when it is
-    known complete: the next sample's header was read, or it has every member the shard's previous
-    sample had.
-    """
-    state: dict[str, Any] = {"current": None, "members": None}
-    try:
-        yield from _iter_tar(stream, state)
-    except tarfile.ReadError:
-        cur, members = state["current"], state["members"]
-        if cur is not None and members is not None and set(cur) >= members:
-            yield cur
-        raise
-
-
-def _iter_tar(stream: IO[bytes], state: dict[str, Any]) -> Iterator[RawSample]:
-    current: RawSample | None = None
-    current_key = b""
-    long_name: bytes | None = None
-    while True:
-        block = _read_exact(stream, 512)
-        if not block:
-            # A tar ends with zero blocks; plain EOF means it was cut, and the group in hand may be partial.
-            raise tarfile.ReadError("tar ends without its end-of-archive blocks")
-        if block == _ZERO_BLOCK:
-            break
-        if len(block) < 512:
-            # When the cut header still names a new sample, the one in hand is complete.
-            cut_key = _header_field(block, 0, 100).rsplit(b"/", 1)[-1].partition(b".")[0] if len(block) >= 100 else b""
-            if current is not None and cut_key and cut_key != current_key:
-                state["current"] = None
-                yield current
-            raise tarfile.ReadError(f"tar header cut after {len(block)} bytes")
-        stored = _header_field(block, 148, 156).strip()
-        if not stored or int(stored, 8) != _header_sum(block):
-            raise tarfile.ReadError("tar header checksum mismatch")
-        size = int(_header_field(block, 124, 136).strip() or b"0", 8)
-        kind = block[156:157]
-        if kind in (b"L", b"x"):  # GNU long name / pax header of the next member
-            meta = _read_member(stream, size)
-            if kind == b"L":
-                long_name = meta.rstrip(b"\0")
-            for rec in meta.split(b"\n") if kind == b"x" else ():
-                if b" path=" in rec:
-                    long_name = rec.split(b" path=", 1)[1]
-            continue
-        if kind not in (b"0", b"\0"):  # directories, links, global headers: not sample members
-            _read_member(stream, size)
-            long_name = None
-            continue
-        if long_name is not None:
-            name, long_name = long_name, None
-        else:
-            name = _header_field(block, 0, 100)
-            prefix = _header_field(block, 345, 500) if block[257:262] == b"ustar" else b""
-            if prefix:
-                name = prefix + b"/" + name
-        key, _, member = name.rsplit(b"/", 1)[-1].partition(b".")
-        if current is not None and key != current_key:
-            state["current"], state["members"] = None, set(current)
-            yield current  # complete: the next sample's header is here
-            current = None
-        data = _read_member(stream, size)
-        if current is None:
-            current, current_key = {"__key__": key}, key
-            state["current"] = current
-        current[member.decode()] = data
-    if current is not None:
-        yield current
 
 
 class ShardCache:
@@ -503,10 +368,10 @@ class ShardReader:
         out: list[RawSample | Missing] = []
         if self.verify and (ref.url, ref.sha256) in _bad_streams:
             msg = f"{ref.url}: did not match the index's sha256 when streamed earlier; skipped"
-            return [Missing(reason="checksum_mismatch") for _ in range(stop - start)], msg
+            return [Missing(reason=SkipReason.CHECKSUM_MISMATCH) for _ in range(stop - start)], msg
         attempts = self.retries if is_remote(ref.url) else 1
         error: str | None = None
-        reason = "truncated_tar"
+        reason = SkipReason.TRUNCATED_TAR
         for attempt in range(attempts):
             index = start + len(out)
             try:
@@ -526,22 +391,24 @@ class ShardReader:
                 return out, None
             except FileNotFoundError as e:
                 self.close()
-                reason, error = "missing_shard", f"{ref.url}: shard file missing ({e.strerror})"
+                reason, error = SkipReason.MISSING_SHARD, f"{ref.url}: shard file missing ({e.strerror})"
                 break
             except StopIteration:
                 self.close()
-                reason, error = "truncated_tar", f"{ref.url}: ends after {start + len(out)} of {ref.samples} samples"
+                reason = SkipReason.TRUNCATED_TAR
+                error = f"{ref.url}: ends after {start + len(out)} of {ref.samples} samples"
                 if not is_remote(ref.url):
                     break
-            except (tarfile.TarError, EOFError) as e:
+            except (ShardTarError, EOFError) as e:
                 self.close()
-                reason, error = "truncated_tar", f"{ref.url}: damaged tar after sample {start + len(out)} ({e})"
+                reason = SkipReason.TRUNCATED_TAR
+                error = f"{ref.url}: damaged tar after sample {start + len(out)} ({e})"
                 if not is_remote(ref.url):
                     break
             except ReadFault as e:
                 self.close()
                 reason, error = e.reason, str(e)
-                if e.reason == "checksum_mismatch":
+                if e.reason == SkipReason.CHECKSUM_MISMATCH:
                     out.clear()  # none of this read is handed on
                     if (ref.url, ref.sha256) in _bad_streams:  # streamed: known at its end, not read again
                         error += f"; its samples before {start} were handed on unverified" if start else ""
@@ -551,7 +418,7 @@ class ShardReader:
             except OSError as e:
                 self.close()
                 remote = is_remote(ref.url)
-                reason = "http_error" if remote else "missing_shard"
+                reason = SkipReason.HTTP_ERROR if remote else SkipReason.MISSING_SHARD
                 error = f"{ref.url}: {'download' if remote else 'open'} failed ({e})"
                 if not remote:
                     break

@@ -3,7 +3,8 @@
 Legend: B batch, H chunk length, A padded action width (Dmax), S context tokens, E Florence text
 width, D flow_dim, P padded proprio width.
 
-Batch keys consumed (the loader's batch, docs/streaming.md; a plain dict):
+Batch keys consumed (the loader's batch: `flower_data.streaming.batch.Batch`, docs/streaming.md; any
+mapping with these keys will do, so a hand-made dict, or one without actions for sampling):
 
     images          {view: uint8 [B, 3, h, w]}   the views named in config.image_views
     prompt          list[str]                     "Agent Type: ..., Action Space: ..., Task: ..."

@@ -1,0 +1,121 @@
+"""Training augmentation of one image (FLOWER's recipe); the random draws come from a generator the caller seeds.
+
+Random-resized crop back to the stored size with scale [0.8, 1.0] and aspect ratio [0.9, 1.1]
+(torchvision's RandomResizedCrop rule), then brightness, contrast and saturation factors in
+[0.9, 1.1] and a hue rotation in [-0.05, 0.05] turns, in a random order (as torchvision's
+ColorJitter), composed into one affine colour map (:func:`colour_affine`) applied with one Pillow
+matrix conversion. docs/streaming.md, Augmentation, says where this differs from torchvision.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image
+
+CROP_SCALE = (0.8, 1.0)
+CROP_RATIO = (0.9, 1.1)
+BRIGHTNESS = 0.1
+CONTRAST = (0.9, 1.1)
+SATURATION = (0.9, 1.1)
+HUE = 0.05
+
+
+@dataclass(frozen=True, kw_only=True)
+class AugmentParams:
+    """One draw of the training augmentation for one image."""
+
+    box: tuple[int, int, int, int]
+    """Crop (left, top, right, bottom) in pixels, resized back to the full size."""
+    brightness: float
+    """Brightness factor (1 = unchanged)."""
+    contrast: float
+    """Contrast factor (1 = unchanged)."""
+    saturation: float
+    """Saturation factor (1 = unchanged)."""
+    hue: float
+    """Hue shift in turns (0 = unchanged)."""
+    order: tuple[int, ...]
+    """Order of the four colour ops: 0 brightness, 1 contrast, 2 saturation, 3 hue."""
+
+
+def sample_augment(rng: np.random.Generator, h: int, w: int) -> AugmentParams:
+    """Draw crop and colour parameters (torchvision's RandomResizedCrop rule: 10 tries, then centre)."""
+    area = h * w
+    box = (0, 0, w, h)
+    for _ in range(10):
+        target = area * rng.uniform(*CROP_SCALE)
+        ratio = math.exp(rng.uniform(math.log(CROP_RATIO[0]), math.log(CROP_RATIO[1])))
+        cw, ch = round(math.sqrt(target * ratio)), round(math.sqrt(target / ratio))
+        if 0 < cw <= w and 0 < ch <= h:
+            x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+            box = (x0, y0, x0 + cw, y0 + ch)
+            break
+    return AugmentParams(
+        box=box,
+        brightness=float(rng.uniform(1 - BRIGHTNESS, 1 + BRIGHTNESS)),
+        contrast=float(rng.uniform(*CONTRAST)),
+        saturation=float(rng.uniform(*SATURATION)),
+        hue=float(rng.uniform(-HUE, HUE)),
+        order=tuple(int(i) for i in rng.permutation(4)),
+    )
+
+
+_LUMA = np.array([0.299, 0.587, 0.114])
+_RGB_TO_YIQ = np.array([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]])
+_YIQ_TO_RGB = np.linalg.inv(_RGB_TO_YIQ)
+_EYE = np.eye(3)
+_GREY = np.outer(np.ones(3), _LUMA)  # x -> grey(x) in every channel
+_LEVELS = np.arange(256, dtype=np.int64)
+
+
+def colour_affine(p: AugmentParams, mean_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The four colour ops in ``p.order`` composed into one affine map ``x -> A x + t`` on RGB.
+
+    brightness ``b x``; contrast ``c x + (1 - c) m`` with ``m`` the mean grey of the image at that
+    point; saturation ``s x + (1 - s) grey(x)``; hue a rotation of the chroma plane (YIQ) by
+    ``2 pi h``. Composing them (no clamping in between) makes the whole jitter one Pillow matrix
+    conversion; the hue rotation approximates torchvision's HSV shift (same angle, same range).
+    """
+    a_total, t_total, mean = _EYE, np.zeros(3), np.asarray(mean_rgb, dtype=np.float64)
+    for op in p.order:
+        if op == 0:
+            a, t = p.brightness * _EYE, np.zeros(3)
+        elif op == 1:
+            m = float(_LUMA @ mean)
+            a, t = p.contrast * _EYE, np.full(3, (1 - p.contrast) * m)
+        elif op == 2:
+            a, t = p.saturation * _EYE + (1 - p.saturation) * _GREY, np.zeros(3)
+        else:
+            c, sn = math.cos(2 * math.pi * p.hue), math.sin(2 * math.pi * p.hue)
+            rot = np.array([[1, 0, 0], [0, c, sn], [0, -sn, c]])  # positive h turns red towards yellow, as HSV
+            a, t = _YIQ_TO_RGB @ rot @ _RGB_TO_YIQ, np.zeros(3)
+        a_total, t_total, mean = a @ a_total, a @ t_total + t, a @ mean + t
+    return a_total, t_total
+
+
+def _mean_rgb(img: Image.Image) -> np.ndarray:
+    """Per-channel mean, exactly as ``ImageStat.Stat(img).mean`` (integer sums of Pillow's histogram,
+    one true division), without its Python loop over 768 bins."""
+    h = np.asarray(img.histogram(), dtype=np.int64).reshape(-1, 256)
+    sums, counts = h @ _LEVELS, h.sum(axis=1)
+    return np.array([int(s) / int(c) if c else 0 for s, c in zip(sums, counts, strict=True)])
+
+
+def _is_identity(a: np.ndarray, t: np.ndarray) -> bool:
+    # np.allclose(a, I) and np.allclose(t, 0) (rtol 1e-5, atol 1e-8), without allclose's overhead
+    return bool(np.all(np.abs(a - _EYE) <= 1e-8 + 1e-5 * _EYE) and np.all(np.abs(t) <= 1e-8))
+
+
+def augment(img: Image.Image, p: AugmentParams) -> Image.Image:
+    """Apply one draw: a crop resized back (bilinear) and one matrix colour conversion, both Pillow C code."""
+    w, h = img.size
+    if p.box != (0, 0, w, h):
+        img = img.resize((w, h), Image.Resampling.BILINEAR, box=p.box)
+    a, t = colour_affine(p, _mean_rgb(img))
+    if not _is_identity(a, t):
+        matrix = tuple(float(v) for row in np.concatenate([a, t[:, None]], axis=1) for v in row)
+        img = img.convert("RGB", matrix)
+    return img
