@@ -26,13 +26,11 @@ from typing import Any
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # model_factories: tests only, not installed
-
-from model_factories import SPACES, make_batch
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repo root: tests.helpers is not installed
 
 from flower_train.model import FlowerPolicy, build_tiny_tokenizer
 from flower_train.model.config import MODEL_PRESETS, model_preset
+from tests.helpers.model_factories import SPACES, make_batch
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 

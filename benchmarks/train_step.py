@@ -31,9 +31,10 @@ DEMO_SOUP = REPO / "data" / "soups" / "demo" / "soup.json"
 
 def synthetic_soup(root: Path, image_size: int = 224) -> Path:
     """A two-dataset soup with smooth images (JPEG sizes like real frames), via the loader's test factory."""
-    sys.path.insert(0, str(REPO / "tests"))
+    sys.path.insert(0, str(REPO))  # the repo root: tests.helpers is not installed
     import numpy as np
-    from soup_factory import Spec, make_soup
+
+    from tests.helpers.soup_factory import Spec, make_soup
 
     def image(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         yy, xx = np.mgrid[0:h, 0:w] / max(h, w)

@@ -32,6 +32,8 @@ from flower_train.train_config import ConfigError, TrainConfig, apply_overrides,
 
 # Keys that may change between a run and its resumption without breaking exactness of what follows.
 RESUMABLE_CHANGES = {"run.max_steps", "run.keep_last", "run.save_every", "run.log_every", "run.tensorboard", "run.plot"}
+# Loader checks and timeouts: they change nothing a good soup yields.
+RESUMABLE_CHANGES |= {"run.verify", "run.stall_timeout_s"}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -201,6 +203,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
     loader_kwargs: dict[str, Any] = {"batch_size": run.batch_size, "rank": rank, "world_size": world}
     loader_kwargs |= {"num_workers": run.num_workers, "seed": run.seed, "train": True, "cache_dir": run.cache_dir}
+    loader_kwargs |= {"verify": run.verify, "stall_timeout_s": run.stall_timeout_s}
     loader_kwargs["pin_memory"] = acc.device.type == "cuda"
     if run.shuffle_buffer is not None:
         loader_kwargs["shuffle_buffer"] = run.shuffle_buffer

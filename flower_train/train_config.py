@@ -134,6 +134,11 @@ class RunConfig:
     """Loader sample shuffle buffer; None = the loader's default."""
     cache_dir: str | None = None
     """Local cache for remote shards; None = no cache."""
+    verify: bool = True
+    """Loader: check each shard's sha256 against soup.json and each sample's values against the batch
+    contract (counted skips ``checksum_mismatch`` / ``bad_values``)."""
+    stall_timeout_s: int = 30
+    """Loader: give up on a remote read that delivers no byte (or under 1 KiB/s) this long, then retry."""
     precision: Precision = "auto"
     """auto = bf16 autocast on GPU, fp32 on CPU; bf16 or fp32 to force."""
     find_unused_parameters: bool = True
@@ -155,6 +160,8 @@ class RunConfig:
         for name in ("batch_size", "max_steps", "log_every", "save_every", "keep_last"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"run.{name} must be >= 1, got {getattr(self, name)}")
+        if self.stall_timeout_s < 1:
+            raise ConfigError(f"run.stall_timeout_s must be >= 1, got {self.stall_timeout_s}")
         if self.num_workers < 0:
             raise ConfigError(f"run.num_workers must be >= 0, got {self.num_workers}")
         if self.shuffle_buffer is not None and self.shuffle_buffer < 1:

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from build_helpers import FAKE_DATA, FakeSource, fake_soup, ref_chunks, ref_normalize, tree_digest
 from PIL import Image
 
 from flower_data.build.driver import run_build
@@ -21,6 +20,7 @@ from flower_data.manifest import load_manifest
 from flower_data.shards import read_shard
 from flower_data.soup import load_soup
 from flower_data.sources import READERS
+from tests.helpers.build_helpers import FAKE_DATA, FakeSource, fake_soup, ref_chunks, ref_normalize, tree_digest
 
 BAD = {2: "nan_action", 5: "missing_key", 7: "undecodable_image", 9: "too_short"}
 #: Found only by the write pass, which decodes the frames (the statistics pass reads none).
@@ -199,7 +199,7 @@ def test_all_bad_dataset_fails_naming_it(tmp_path: Path) -> None:
 
 
 def test_jpeg_size_and_order_helpers() -> None:
-    from build_helpers import frame, jpeg
+    from tests.helpers.build_helpers import frame, jpeg
 
     rng = np.random.default_rng(0)
     img = Image.fromarray(frame(rng, 40, 48))

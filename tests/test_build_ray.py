@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from build_helpers import ref_chunks, ref_normalize, tree_digest
 from PIL import Image
 
 from flower_data import synth
@@ -35,13 +34,15 @@ from flower_data.manifest import load_manifest
 from flower_data.shards import read_shard
 from flower_data.soup import load_soup
 from flower_data.standardize import standardize
+from tests.helpers.build_helpers import ref_chunks, ref_normalize, tree_digest
+from tests.helpers.factories import DEMO_EPISODES, DEMO_MANIFEST, DEMO_SEED
 
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
-MANIFEST = REPO / "manifests" / "demo.yaml"
+MANIFEST = DEMO_MANIFEST
 BIN = Path(sys.executable).parent
-EPISODES = 6
+EPISODES, SEED = DEMO_EPISODES, DEMO_SEED  # what the demo_twins fixture (tests/conftest.py) holds
 # Small shards and tasks so several tasks and shards exist even on 6-episode twins.
 BUILD_ARGS = ["--shard-size", "100", "--max-episodes-per-task", "2"]
 
@@ -62,16 +63,7 @@ def _env(token: str) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def twins(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("twins")
-    for d in load_manifest(MANIFEST, data_root=str(root)).datasets:
-        name = d.name
-        synth.write(name, root, EPISODES, 0)
-    return root
-
-
-@pytest.fixture(scope="module")
-def job_soup(twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def job_soup(demo_twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The demo soup built by ``ray job submit`` to a local head started (and stopped) here."""
     out = tmp_path_factory.mktemp("job") / "soup"
     token = secrets.token_hex(32)
@@ -112,7 +104,7 @@ def job_soup(twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
         assert refused.returncode != 0
         cmd = [str(BIN / "ray"), "job", "submit", "--address", url, "--working-dir", "."]
         cmd += ["--", "python", "pipelines/build_soup.py", "--manifest", "manifests/demo.yaml"]
-        cmd += ["--data-root", str(twins), "--output", str(out), *BUILD_ARGS]
+        cmd += ["--data-root", str(demo_twins), "--output", str(out), *BUILD_ARGS]
         job = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
         assert job.returncode == 0, job.stdout[-4000:] + job.stderr[-4000:]
         assert "succeeded" in job.stdout + job.stderr
@@ -134,7 +126,7 @@ def _reference(twins: Path) -> dict[str, dict[int, object]]:
     for d in manifest.datasets:
         space = manifest.action_spaces[d.action_space]
         eps: dict[int, object] = {}
-        for i, twin in enumerate(synth.generate(d.name, EPISODES, 0)):
+        for i, twin in enumerate(synth.generate(d.name, EPISODES, SEED)):
             steps = dict(twin.steps)
             if d.source.format == "zarr":  # the zarr reader repeats the episode's meta/language per step
                 steps["language_instruction"] = np.array([twin.metadata["language"]] * twin.length)
@@ -212,8 +204,8 @@ def check_soup(out: Path, twins: Path) -> None:
     assert (out / "report.md").is_file() and (out / "plots" / "contact_sheet.png").is_file()
 
 
-def test_ray_job_submit_builds_the_demo_soup(job_soup: Path, twins: Path) -> None:
-    check_soup(job_soup, twins)
+def test_ray_job_submit_builds_the_demo_soup(job_soup: Path, demo_twins: Path) -> None:
+    check_soup(job_soup, demo_twins)
 
 
 def _build_cmd(twins: Path, out: Path) -> list[str]:
@@ -240,12 +232,12 @@ def _session_pids(sid: int, title: bytes) -> list[int]:
     return found
 
 
-def test_killed_worker_and_killed_driver_give_identical_bytes(job_soup: Path, twins: Path, tmp_path: Path) -> None:
+def test_killed_worker_and_killed_driver_give_identical_bytes(job_soup: Path, demo_twins: Path, tmp_path: Path) -> None:
     ref = tree_digest(job_soup)
     env = _env(secrets.token_hex(32))
     # 1. SIGKILL a worker while it runs a write task: Ray retries it; the bytes do not change.
     out = tmp_path / "killed_worker"
-    proc = subprocess.Popen(_build_cmd(twins, out), cwd=REPO, env=env, start_new_session=True, text=True,
+    proc = subprocess.Popen(_build_cmd(demo_twins, out), cwd=REPO, env=env, start_new_session=True, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
     killed = None
     try:
@@ -265,7 +257,7 @@ def test_killed_worker_and_killed_driver_give_identical_bytes(job_soup: Path, tw
     assert tree_digest(out) == ref
     # 2. Kill the whole build (driver and its Ray) once some tasks have finished, then rerun: resumes.
     out = tmp_path / "killed_driver"
-    proc = subprocess.Popen(_build_cmd(twins, out), cwd=REPO, env=env, start_new_session=True,
+    proc = subprocess.Popen(_build_cmd(demo_twins, out), cwd=REPO, env=env, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     try:
         deadline = time.time() + 400
@@ -277,7 +269,7 @@ def test_killed_worker_and_killed_driver_give_identical_bytes(job_soup: Path, tw
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(60)
     assert not (out / "soup.json").exists()
-    rerun = subprocess.run(_build_cmd(twins, out), cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    rerun = subprocess.run(_build_cmd(demo_twins, out), cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stdout[-4000:] + rerun.stderr[-4000:]
     assert tree_digest(out) == ref
     assert "tasks reused from an earlier run" in rerun.stdout

@@ -24,7 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from build_helpers import FakeSource, fake_soup, tree_digest
 
 import flower_data.build.ray_executor as ray_executor
 import flower_data.build.write_pass as write_pass
@@ -34,6 +33,7 @@ from flower_data.build.executors import LocalExecutor
 from flower_data.build.plan import BuildContext, BuildError, BuildOptions
 from flower_data.manifest import load_manifest
 from flower_data.sources import READERS
+from tests.helpers.build_helpers import FakeSource, fake_soup, tree_digest
 
 REPO = Path(__file__).resolve().parents[1]
 BUILD_ARGS = ["--shard-size", "16", "--max-episodes-per-task", "4", "--seed", "3"]

@@ -193,7 +193,7 @@ def test_check_command(tmp_path, capsys):
 
 
 def test_source_lacks_mapped_keys(tmp_path):
-    import factories
+    from tests.helpers import factories
 
     store = factories.write_kitchen(tmp_path, episodes=2)
     good = _entry(source={"format": "zarr", "path": str(store)}, proprio="joint_state", standardize="kitchen")
@@ -222,7 +222,7 @@ def test_check_command_on_the_twins_as_a_user_types_it(tmp_path):
     import subprocess
     import sys
 
-    import factories
+    from tests.helpers import factories
 
     factories.write_twins(tmp_path, episodes=2)
     root = Path(__file__).resolve().parents[1]

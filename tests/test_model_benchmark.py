@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import json
 from pathlib import Path
 
 import torch
-from model_factories import SPACES, make_batch
 
-from flower_train.model import FlowerPolicy
-from flower_train.model.config import model_preset
+from tests.helpers.model_factories import make_batch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,8 +26,8 @@ def test_benchmark_writes_json(tmp_path):
         assert result[key] > 0
 
 
-def test_bf16_weights_sample():
+def test_bf16_weights_sample(tiny_policy):
+    policy = copy.deepcopy(tiny_policy).to(torch.bfloat16)
     torch.manual_seed(0)
-    policy = FlowerPolicy(model_preset("debug"), SPACES).eval().to(torch.bfloat16)
     actions = policy.sample(make_batch([0, 2]), steps=2)
     assert actions.dtype == torch.float32 and torch.isfinite(actions).all() and actions.abs().max() <= 1

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 import torch
-from model_factories import SPACES, make_batch, make_statistics
 from transformers import Florence2ForConditionalGeneration
 
 from flower_train.model import FlowerPolicy, build_tiny_tokenizer, florence2_config
 from flower_train.model.config import model_preset
+from tests.helpers.model_factories import SPACES, make_batch, make_statistics
 
 
 def test_save_load_round_trip_gives_identical_outputs(tmp_path):
@@ -39,8 +39,8 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path):
     assert torch.equal(policy(batch, generator=g1)["loss"], loaded(batch, generator=g2)["loss"])
 
 
-def test_checkpoint_has_no_decoder_and_refuses_unknown_formats(tmp_path):
-    policy = FlowerPolicy(model_preset("debug"), SPACES)
+def test_checkpoint_has_no_decoder_and_refuses_unknown_formats(tmp_path, tiny_policy):
+    policy = tiny_policy
     assert not [k for k in policy.state_dict() if "decoder." in k.replace("heads.decoders.", "") or "lm_head" in k]
     policy.save_pretrained(tmp_path)
     meta = json.loads((tmp_path / "config.json").read_text())
@@ -50,9 +50,9 @@ def test_checkpoint_has_no_decoder_and_refuses_unknown_formats(tmp_path):
         FlowerPolicy.from_pretrained(tmp_path)
 
 
-def test_unnormalize_inverts_the_soup_normalisation():
+def test_unnormalize_inverts_the_soup_normalisation(tiny_policy):
     stats = make_statistics()
-    policy = FlowerPolicy(model_preset("debug"), SPACES, stats)
+    policy = tiny_policy  # built with make_statistics()
     rng = np.random.default_rng(0)
     raw = np.zeros((2, 3, 14), np.float32)
     names = ["ds_a", "ds_c"]
@@ -107,7 +107,7 @@ def test_florence2_directory_loads_through_the_user_path(tmp_path):
     assert out.shape == (2, 8, 14)
 
 
-def test_pixel_norm_choice_changes_the_statistics():
-    clip = FlowerPolicy(model_preset("debug"), SPACES).vlm.pixel_mean.flatten().tolist()
+def test_pixel_norm_choice_changes_the_statistics(tiny_policy):
+    clip = tiny_policy.vlm.pixel_mean.flatten().tolist()  # the debug preset's default
     flo = FlowerPolicy(model_preset("debug", pixel_norm="florence"), SPACES).vlm.pixel_mean.flatten().tolist()
     assert clip == pytest.approx([0.48145466, 0.4578275, 0.40821073]) and flo == pytest.approx([0.485, 0.456, 0.406])

@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
-from model_factories import SPACES
 
 from flower_train import params
 from flower_train.model.config import model_preset
+from tests.helpers.model_factories import SPACES
 
 
 @pytest.fixture(scope="module")

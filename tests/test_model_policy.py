@@ -6,12 +6,12 @@ import dataclasses
 
 import pytest
 import torch
-from model_factories import PROMPTS, SPACES, make_batch, select
 
 from flower_train.model import FlowerPolicy
 from flower_train.model.config import ModelConfig, model_preset
 from flower_train.optim import build_optimizers
 from flower_train.train_config import train_preset
+from tests.helpers.model_factories import PROMPTS, SPACES, make_batch, select
 
 ATOL = 1e-5
 
@@ -174,10 +174,15 @@ def test_proprio_embedding_conditions_only_samples_with_proprio():
     assert torch.allclose(v[1], v2[1], atol=ATOL)
 
 
-def test_paper_projection_order_runs():
-    p = build(seed=7, projection_order="linear_norm").eval()
+def test_projection_orders_run():
+    # Default: the paper's Linear -> RMSNorm(D); option: the released RMSNorm(E) -> Linear.
+    p = build(seed=7).eval()
+    assert p.config.projection_order == "linear_norm"
     assert p.cond_proj.norm.weight.shape[0] == p.config.flow_dim
     assert p.sample(make_batch([1]), steps=2).shape == (1, 8, 14)
+    released = build(seed=7, projection_order="norm_linear").eval()
+    assert released.cond_proj.norm.weight.shape[0] == released.vlm.width
+    assert released.sample(make_batch([1]), steps=2).shape == (1, 8, 14)
 
 
 def test_optimizer_sides_partition_trainable_params():
@@ -203,7 +208,8 @@ def test_optimizer_sides_partition_trainable_params():
 @pytest.mark.parametrize("no_decay_on_vlm", [False, True])
 def test_trainer_weight_decay_per_parameter(no_decay_on_vlm: bool):
     # The trainer's grouping (build_optimizers, as flower_train/trainer.py calls it) against a rule
-    # written out here: the flow side exempts vectors, the AdaLN adapters and global controllers;
+    # written out here: the flow side exempts vectors, norm weights (the per-space ones are
+    # [spaces, D] matrices), the AdaLN adapters and global controllers;
     # the VLM side decays everything with its own weight decay unless no_decay_on_vlm, which
     # exempts its vectors and embedding tables.
     p = build(seed=8)
@@ -225,7 +231,7 @@ def test_trainer_weight_decay_per_parameter(no_decay_on_vlm: bool):
             exempt = no_decay_on_vlm and (q.ndim < 2 or n in embeddings)
             want[n] = 0.0 if exempt else optim.vlm.weight_decay
         else:
-            exempt = q.ndim < 2 or ".adaln." in n or n.startswith("heads.global_adaln.")
+            exempt = q.ndim < 2 or ".norm" in n or ".adaln." in n or n.startswith("heads.global_adaln.")
             want[n] = 0.0 if exempt else optim.flow.weight_decay
     assert got == want
     assert "vlm.flow_token" not in got  # frozen: in neither optimiser
@@ -253,7 +259,9 @@ def test_debug_preset_learns_a_fixed_batch():
 
 def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="time_sampling"):
-        ModelConfig(time_sampling="uniform")
+        ModelConfig(time_sampling="gaussian")
+    with pytest.raises(ValueError, match="block_norms"):
+        ModelConfig(block_norms="per_dataset")
     with pytest.raises(ValueError, match="flow_heads"):
         model_preset("debug", flow_heads=5)
     with pytest.raises(ValueError, match="unknown model preset"):

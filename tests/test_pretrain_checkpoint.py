@@ -11,8 +11,6 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from model_factories import SPACES
-from pretrain_helpers import small_soup
 
 from flower_train.checkpoint import (
     CheckpointError,
@@ -27,6 +25,7 @@ from flower_train.checkpoint import (
 )
 from flower_train.optim import build_optimizers
 from flower_train.train_config import train_preset
+from tests.helpers.model_factories import SPACES
 
 
 @pytest.fixture(scope="module")
@@ -131,27 +130,26 @@ def test_rng_round_trip_through_json() -> None:
     assert (random.random(), np.random.randn(3).tolist(), torch.randn(4).tolist()) == want
 
 
-def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path, capsys) -> None:
+def test_fresh_run_refuses_a_folder_that_holds_a_run(tmp_path, capsys, pretrain_soup) -> None:
     from flower_train.pretrain import main
 
-    soup = small_soup(tmp_path / "soup")
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     (run_dir / "metrics.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
-    args = ["--preset", "debug", "--soup", str(soup), "--output", str(run_dir), "--set", "run.tensorboard=false"]
+    args = ["--preset", "debug", "--soup", str(pretrain_soup), "--output", str(run_dir)]
+    args += ["--set", "run.tensorboard=false"]
     assert main(args) == 2
     assert "already holds a run; continue it with --resume auto" in capsys.readouterr().err
 
 
-def test_resume_with_other_action_spaces_is_a_clear_error(tmp_path, capsys) -> None:
-    from soup_factory import Spec, make_soup
-
+def test_resume_with_other_action_spaces_is_a_clear_error(tmp_path, capsys, pretrain_soup) -> None:
     from flower_train.pretrain import main
+    from tests.helpers.soup_factory import Spec, make_soup
 
     run_dir = tmp_path / "run"
     sets = ["--set", "run.tensorboard=false", "--set", "run.plot=false", "--set", "run.batch_size=2"]
     base = ["--preset", "debug", "--output", str(run_dir), "--max-steps", "1", *sets]
-    assert main(["--soup", str(small_soup(tmp_path / "soup")), *base]) == 0
+    assert main(["--soup", str(pretrain_soup), *base]) == 0
     other = make_soup(
         tmp_path / "other", [Spec(name="gamma", action_space="joint_pos", episodes=4, steps=12, shards=1)],
         chunk_length=8, image_size=(32, 32),
@@ -240,12 +238,12 @@ def test_checkpoint_without_checksums_resumes_with_a_warning(tmp_path, trained) 
 
 
 @pytest.mark.parametrize("kind", ["flip", "truncate"])
-def test_cli_resume_auto_falls_back_and_explicit_resume_exits_2(tmp_path, capsys, kind: str) -> None:
+def test_cli_resume_auto_falls_back_and_explicit_resume_exits_2(tmp_path, capsys, pretrain_soup, kind: str) -> None:
     from flower_train.pretrain import main
 
     run_dir = tmp_path / "run"
     sets = ["--set", "run.tensorboard=false", "--set", "run.plot=false", "--set", "run.batch_size=2"]
-    args = ["--preset", "debug", "--soup", str(small_soup(tmp_path / "soup")), "--output", str(run_dir)]
+    args = ["--preset", "debug", "--soup", str(pretrain_soup), "--output", str(run_dir)]
     args += ["--max-steps", "2", "--set", "run.save_every=1", "--set", "run.log_every=1", *sets]
     assert main(args) == 0
     want = {r["step"]: r["loss"] for r in map(json.loads, (run_dir / "metrics.jsonl").read_text().splitlines())}

@@ -7,12 +7,23 @@ import subprocess
 import sys
 
 import pytest
-from pretrain_helpers import REPO, env, finish, losses, multi, pretrain_args, records, run, small_soup, start
 from safetensors.torch import load_file
 
 from flower_train.checkpoint import list_checkpoints
 from flower_train.optim import lr_at
 from flower_train.train_config import apply_overrides, train_preset
+from tests.helpers.pretrain_helpers import (
+    REPO,
+    env,
+    finish,
+    losses,
+    multi,
+    pretrain_args,
+    records,
+    run,
+    small_soup,
+    start,
+)
 
 # Fixed schedule length, so that a 4-step run continued to 8 steps follows the 8-step run's learning rates.
 EXTRA = ["--set", "optim.grad_accum=2", "--set", "run.debug_keys=true", "--set", "run.save_every=100"]
@@ -74,11 +85,10 @@ def test_two_processes_train_checkpoint_and_resume(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_cpu_launch_that_starts_one_process_fails_loudly(tmp_path) -> None:
-    soup = small_soup(tmp_path / "soup")
+def test_cpu_launch_that_starts_one_process_fails_loudly(tmp_path, pretrain_soup) -> None:
     cmd = [sys.executable, "-m", "accelerate.commands.launch", "--cpu", "--num_processes", "2", "--num_machines", "1"]
     cmd += ["--mixed_precision", "no", "--dynamo_backend", "no", "-m", "flower_train.pretrain"]
-    cmd += pretrain_args(soup, tmp_path / "run", steps=2, workers=0)
+    cmd += pretrain_args(pretrain_soup, tmp_path / "run", steps=2, workers=0)
     proc = subprocess.run(cmd, cwd=REPO, env=env(), capture_output=True, text=True, timeout=240)
     assert proc.returncode != 0
     assert "starts only one process" in proc.stderr

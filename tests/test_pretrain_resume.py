@@ -7,23 +7,22 @@ import os
 import signal
 
 import pytest
-from pretrain_helpers import finish, losses, pretrain_args, run, single, small_soup, start, wait_for_step
 from safetensors.torch import load_file
 
 from flower_train.checkpoint import list_checkpoints
+from tests.helpers.pretrain_helpers import finish, losses, pretrain_args, run, single, start, wait_for_step
 
 STEPS = 40
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("workers", [0, 2])
-def test_kill_and_resume_gives_identical_losses(tmp_path, workers: int) -> None:
-    soup = small_soup(tmp_path / "soup")
+def test_kill_and_resume_gives_identical_losses(tmp_path, pretrain_soup, workers: int) -> None:
     ref_dir, cut_dir = tmp_path / "ref", tmp_path / "cut"
     tensorboard = ["--set", "run.tensorboard=true"] if workers == 0 else []  # once is enough
-    ref_args = pretrain_args(soup, ref_dir, steps=STEPS, workers=workers, extra=tensorboard)
+    ref_args = pretrain_args(pretrain_soup, ref_dir, steps=STEPS, workers=workers, extra=tensorboard)
     ref = start(single(ref_args), tmp_path / "ref.log")
-    cut = start(single(pretrain_args(soup, cut_dir, steps=STEPS, workers=workers)), tmp_path / "cut.log")
+    cut = start(single(pretrain_args(pretrain_soup, cut_dir, steps=STEPS, workers=workers)), tmp_path / "cut.log")
     try:
         seen = wait_for_step(cut, cut_dir, 22, tmp_path / "cut.log")
         os.kill(cut.pid, signal.SIGKILL)
@@ -36,7 +35,10 @@ def test_kill_and_resume_gives_identical_losses(tmp_path, workers: int) -> None:
     (last_step, _last_ckpt), *_ = reversed(list_checkpoints(cut_dir))
     assert last_step == 20, list_checkpoints(cut_dir)
 
-    run(single([*pretrain_args(soup, cut_dir, steps=STEPS, workers=workers), "--resume", "auto"]), tmp_path / "res.log")
+    run(
+        single([*pretrain_args(pretrain_soup, cut_dir, steps=STEPS, workers=workers), "--resume", "auto"]),
+        tmp_path / "res.log",
+    )
     finish(ref, tmp_path / "ref.log")
 
     want, got = losses(ref_dir), losses(cut_dir)

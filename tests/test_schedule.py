@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from model_factories import SPACES
 
 from flower_train.optim import build_optimizers, lr_at, multiplier, set_lr
 from flower_train.train_config import OptimConfig, OptimizerConfig, ScheduleConfig, train_preset
+from tests.helpers.model_factories import SPACES
 
 PAPER = train_preset("flower").optim
 

@@ -246,7 +246,7 @@ def test_bytes_equal_webdataset_tarwriter(tmp_path) -> None:
 
 
 def test_loader_reader_reads_our_shards(tmp_path) -> None:
-    from flower_data.streaming.reader import iter_tar
+    from flower_data.shards import iter_tar
 
     samples = [_sample(3, t, proprio=t != 1) for t in range(4)]
     write_shard(tmp_path / "s.tar", samples)
@@ -260,7 +260,7 @@ def test_loader_reader_reads_our_shards(tmp_path) -> None:
 def test_spliced_headers_equal_tarfiles() -> None:
     """write_shard's header splicing gives tarfile's bytes for every name length and size, and falls
     back to tarfile itself where a header needs more than USTAR (long or non-ASCII names, huge sizes)."""
-    from flower_data.shards import _Headers
+    from flower_data.shards.writer import _Headers
 
     with tarfile.open(fileobj=io.BytesIO(), mode="w") as tar:
         headers = _Headers(tar)
@@ -275,7 +275,7 @@ def test_spliced_headers_equal_tarfiles() -> None:
 
 
 def test_npy_members_equal_np_save() -> None:
-    from flower_data.shards import _npy_bytes
+    from flower_data.shards.format import _npy_bytes
 
     rng = np.random.default_rng(3)
     arrays = [
@@ -291,3 +291,83 @@ def test_npy_members_equal_np_save() -> None:
         assert _npy_bytes(a) == buf.getvalue()
     with pytest.raises(ValueError, match="pickle"):
         _npy_bytes(np.array([{"a": 1}], dtype=object))
+
+
+def test_read_shard_names_shard_and_sample_on_tar_damage(tmp_path) -> None:
+    """read_shard parses with the loader's tar reader; damage the loader counts as truncated_tar is
+    a ShardTarError here, naming the shard and the sample in hand."""
+    from flower_data.shards import ShardTarError
+
+    samples = [_sample(3, t) for t in range(3)]
+    write_shard(tmp_path / "s.tar", samples)
+    data = (tmp_path / "s.tar").read_bytes()
+    cut = tmp_path / "cut.tar"
+    cut.write_bytes(data[: len(data) // 2])
+    got: list[ShardSample] = []
+    with pytest.raises(ShardTarError) as ei:
+        got.extend(read_shard(cut))
+    assert isinstance(ei.value, ShardFormatError) and isinstance(ei.value, tarfile.ReadError)
+    assert ei.value.shard == str(cut) and str(cut) in str(ei.value) and ei.value.key is not None
+    assert [s.key for s in got] == [s.key for s in samples[: len(got)]] and len(got) < 3
+    bad_sum = bytearray(data)
+    bad_sum[148] = ord("z")  # the first header's checksum field, not an octal number
+    (tmp_path / "sum.tar").write_bytes(bytes(bad_sum))
+    with pytest.raises(ShardTarError, match="checksum"):
+        list(read_shard(tmp_path / "sum.tar"))
+
+
+def test_read_shard_refuses_repeated_and_scattered_members_the_loader_steps_over(tmp_path) -> None:
+    from flower_data.shards import iter_tar
+
+    a, b = encode_sample(_sample(1, 0)), encode_sample(_sample(1, 1))
+
+    def members(d: dict) -> list[tuple[str, bytes]]:
+        return [(f"{d['__key__']}.{m}", v) for m, v in sorted(d.items()) if m != "__key__"]
+
+    def tar(name: str, entries: list[tuple[str, bytes]]):
+        with tarfile.open(tmp_path / name, "w") as tf:
+            for member, data in entries:
+                ti = tarfile.TarInfo(member)
+                ti.size = len(data)
+                tf.addfile(ti, io.BytesIO(data))
+        return tmp_path / name
+
+    twice = tar("twice.tar", [*members(a), members(a)[-1]])
+    with pytest.raises(ShardFormatError, match="twice") as ei:
+        list(read_shard(twice))
+    assert ei.value.shard == str(twice) and ei.value.key == a["__key__"] and ei.value.member == "wrist.jpg"
+    scattered = tar("scattered.tar", [*members(a), *members(b), members(a)[-1]])
+    got: list[ShardSample] = []
+    with pytest.raises(ShardFormatError, match="not contiguous"):
+        got.extend(read_shard(scattered))
+    assert [s.key for s in got] == [a["__key__"], b["__key__"]]
+    with open(scattered, "rb") as f:  # the loader's reading: three groups, the decoder judges each
+        assert [r["__key__"].decode() for r in iter_tar(f)] == [a["__key__"], b["__key__"], a["__key__"]]
+
+
+def test_core_modules_import_without_torch() -> None:
+    """The core install (no ``train`` extra) reads manifests, builds soups and reads shards: none of
+    these modules imports torch. (The streaming loader does; it needs the ``train`` extra.)"""
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    code = textwrap.dedent(
+        """
+        import importlib, pkgutil, sys
+
+        class NoTorch:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] == "torch":
+                    raise ImportError(f"{name} is blocked in this test")
+
+        sys.meta_path.insert(0, NoTorch())
+        import flower_data.build, flower_data.manifest, flower_data.shards, flower_data.soup
+        for m in pkgutil.walk_packages(flower_data.build.__path__, "flower_data.build."):
+            importlib.import_module(m.name)
+        assert not [k for k in sys.modules if k.split(".")[0] == "torch"]
+        """
+    )
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=root)

@@ -110,7 +110,6 @@ def test_readers_transforms_and_build_use_the_members() -> None:
     assert not hits, hits
 
 
-@pytest.mark.xfail(strict=False, reason="the streaming loader's reasons are being moved to SkipReason")
 def test_the_loader_uses_the_members() -> None:
     files = _files("flower_data/streaming", "flower_data/shards", "flower_data/shards.py")
     assert files

@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import factories
 import h5py
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ from flower_data import synth
 from flower_data.episode import EpisodeError, RawEpisode, Skip
 from flower_data.sources import open_source
 from flower_data.sources.libero_hdf5 import LiberoHdf5Source
+from tests.helpers import factories
 
 EPISODES = 12  # demo_10 and demo_11 must come after demo_9
 

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import io
-import shutil
 import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import factories
 import numpy as np
 import pytest
 from PIL import Image
@@ -20,6 +18,7 @@ from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
 from flower_data.sources import open_source
 from flower_data.sources.rlds import RldsSource
 from flower_data.synth.specs import RLDS_SPECS
+from tests.helpers import factories
 
 EPISODES, SEED = 5, 1
 
@@ -36,7 +35,7 @@ def _src(path: Path, name: str = "ds") -> RldsSource:
     return src
 
 
-#: What a read of the six-episode ``damaged`` fixture gives when record 1 alone is bad.
+#: What a read of the six-episode ``damaged_cmu`` fixture gives when record 1 alone is bad.
 SECOND_SKIPPED = ["RawEpisode", "Skip", "RawEpisode", "RawEpisode", "RawEpisode", "RawEpisode"]
 
 
@@ -173,18 +172,6 @@ def test_not_a_tfds_folder_and_unknown_option(tmp_path: Path, twins: dict[str, P
 # bad input: damage one record of the first shard (3 episodes in shard 0, 3 in shard 1)
 
 
-@pytest.fixture(scope="module")
-def base(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return factories.write_rlds(tmp_path_factory.mktemp("base"), "cmu_play_fusion", 6, seed=2, num_shards=2)
-
-
-@pytest.fixture()
-def damaged(base: Path, tmp_path: Path) -> Path:
-    path = tmp_path / "cmu_play_fusion" / "0.1.0"
-    shutil.copytree(base, path)
-    return path
-
-
 def _edit(record: int, fn: Callable[[Any], None]) -> Callable[[Path], None]:
     def apply(path: Path) -> None:
         factories.edit_records(factories.shard_files(path)[0], lambda ex, i: fn(ex) if i == record else None)
@@ -249,11 +236,11 @@ BAD_CASES: dict[str, tuple[Callable[[Path], None], str, str | None]] = {
 
 
 @pytest.mark.parametrize("case", list(BAD_CASES))
-def test_bad_record_raises_or_is_skipped(damaged: Path, case: str) -> None:
+def test_bad_record_raises_or_is_skipped(damaged_cmu: Path, case: str) -> None:
     damage, reason, field = BAD_CASES[case]
-    damage(damaged)
-    src = _src(damaged, "cmu")
-    shard0 = factories.shard_files(damaged)[0].name
+    damage(damaged_cmu)
+    src = _src(damaged_cmu, "cmu")
+    shard0 = factories.shard_files(damaged_cmu)[0].name
     out = _read_all(src, max_episodes=10, errors="skip")
     assert _kinds(out) == SECOND_SKIPPED
     skip = out[1]
@@ -267,22 +254,22 @@ def test_bad_record_raises_or_is_skipped(damaged: Path, case: str) -> None:
         assert repr(field) in msg
 
 
-def test_undecodable_image_passes_when_images_are_not_read(damaged: Path) -> None:
-    BAD_CASES["undecodable_image"][0](damaged)
-    out = _read_all(_src(damaged), errors="raise", images=False)
+def test_undecodable_image_passes_when_images_are_not_read(damaged_cmu: Path) -> None:
+    BAD_CASES["undecodable_image"][0](damaged_cmu)
+    out = _read_all(_src(damaged_cmu), errors="raise", images=False)
     assert all(isinstance(e, RawEpisode) for e in out)
 
 
 @pytest.mark.parametrize("mode", ["flip", "truncate"])
-def test_corrupt_tfrecord_loses_the_rest_of_that_file_only(damaged: Path, mode: str) -> None:
-    factories.corrupt_tfrecord(factories.shard_files(damaged)[0], record=1, mode=mode)  # type: ignore[arg-type]
-    src = _src(damaged, "cmu")
+def test_corrupt_tfrecord_loses_the_rest_of_that_file_only(damaged_cmu: Path, mode: str) -> None:
+    factories.corrupt_tfrecord(factories.shard_files(damaged_cmu)[0], record=1, mode=mode)  # type: ignore[arg-type]
+    src = _src(damaged_cmu, "cmu")
     out = _read_all(src, max_episodes=10, errors="skip")
     assert _kinds(out) == ["RawEpisode", "Skip", "Skip", "RawEpisode", "RawEpisode", "RawEpisode"]
     for s in out[1:3]:
         assert isinstance(s, Skip) and s.reason == "corrupt_record" and "2 episode(s) of this slice lost" in s.detail
     # Slices of the undamaged file never touch the damaged one.
-    second = [p for p in src.plan(10) if p.file == factories.shard_files(damaged)[1].name]
+    second = [p for p in src.plan(10) if p.file == factories.shard_files(damaged_cmu)[1].name]
     assert all(isinstance(e, RawEpisode) for p in second for e in src.read(p))
     with pytest.raises(EpisodeError, match=r"'cmu'.*tfrecord-00000-of-00002 #1: corrupt_record"):
         _read_all(src, max_episodes=10)
@@ -298,30 +285,30 @@ def test_nan_written_through_tfds_is_caught(tmp_path: Path) -> None:
     assert isinstance(out[2], Skip) and out[2].reason == "nan_action" and "first at step 4" in out[2].detail
 
 
-def test_keys_leave_a_damaged_unused_field_unread(damaged: Path) -> None:
+def test_keys_leave_a_damaged_unused_field_unread(damaged_cmu: Path) -> None:
     """A field ``keys`` leaves out is not parsed: its damage skips nothing; a used field's still does."""
-    _edit(1, _drop_one_float("steps/reward"))(damaged)
-    src = _src(damaged, "cmu")
+    _edit(1, _drop_one_float("steps/reward"))(damaged_cmu)
+    src = _src(damaged_cmu, "cmu")
     out = _read_all(src, max_episodes=10, errors="skip", keys={"action", "observation/state"})
     assert all(isinstance(e, RawEpisode) for e in out) and len(out) == 6
     full = _read_all(src, max_episodes=10, errors="skip")
     assert [e.index for e in full if isinstance(e, Skip)] == [1]
-    _edit(2, _nan("steps/action"))(damaged)
+    _edit(2, _nan("steps/action"))(damaged_cmu)
     out = _read_all(src, max_episodes=10, errors="skip", keys={"action"})
     assert [(e.index, e.reason) for e in out if isinstance(e, Skip)] == [(2, "nan_action")]
 
 
-def test_slice_from_mid_file_reads_from_its_offset(damaged: Path) -> None:
+def test_slice_from_mid_file_reads_from_its_offset(damaged_cmu: Path) -> None:
     """A slice starting at record k is read from k's byte offset (earlier records are not read):
     the offsets match the file's framing, slices of one record each equal the whole read, and damage
     to an earlier record's payload costs only that record (its own slice reports it)."""
     from flower_data.sources.rlds import _offset_of
 
-    first = factories.shard_files(damaged)[0]
+    first = factories.shard_files(damaged_cmu)[0]
     frames = factories._record_offsets(first.read_bytes())  # (payload start, length) per record
     assert [_offset_of(first, k) for k in range(len(frames))] == [start - 12 for start, _ in frames]
     assert _offset_of(first, len(frames) + 1) is None
-    src = _src(damaged, "cmu")
+    src = _src(damaged_cmu, "cmu")
     whole = _read_all(src, max_episodes=10)
     singles = _read_all(src, max_episodes=1)
     assert [e.episode_id for e in singles] == [e.episode_id for e in whole]
@@ -334,10 +321,10 @@ def test_slice_from_mid_file_reads_from_its_offset(damaged: Path) -> None:
     assert isinstance(out[1], Skip) and out[1].reason == "corrupt_record"
 
 
-def test_slice_after_a_cut_in_the_file_is_lost_as_truncated(damaged: Path) -> None:
-    first = factories.shard_files(damaged)[0]
+def test_slice_after_a_cut_in_the_file_is_lost_as_truncated(damaged_cmu: Path) -> None:
+    first = factories.shard_files(damaged_cmu)[0]
     factories.corrupt_tfrecord(first, record=1, mode="truncate")
-    out = _read_all(_src(damaged, "cmu"), max_episodes=1, errors="skip")
+    out = _read_all(_src(damaged_cmu, "cmu"), max_episodes=1, errors="skip")
     assert _kinds(out) == ["RawEpisode", "Skip", "Skip", "RawEpisode", "RawEpisode", "RawEpisode"]
     assert all(isinstance(s, Skip) and s.reason == "corrupt_record" for s in out[1:3])
     assert isinstance(out[2], Skip) and "truncated" in out[2].detail

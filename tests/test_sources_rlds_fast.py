@@ -15,7 +15,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import factories
 import numpy as np
 import pytest
 
@@ -23,6 +22,7 @@ from flower_data.episode import EpisodeError, RawEpisode, Skip
 from flower_data.sources import open_source
 from flower_data.sources.rlds import RldsSource
 from flower_data.synth.specs import RLDS_SPECS
+from tests.helpers import factories
 
 EPISODES, SEED = 4, 3
 
@@ -116,19 +116,7 @@ def test_fast_parse_equals_tfds_parse(twins: dict[str, Path], name: str, images:
 # ---------------------------------------------------------------------------------------------
 # damaged records: the fast parse declines them and TFDS gives today's answer
 
-N_EPISODES = 6  # 3 per shard
-
-
-@pytest.fixture(scope="module")
-def base(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return factories.write_rlds(tmp_path_factory.mktemp("base"), "cmu_play_fusion", N_EPISODES, seed=2, num_shards=2)
-
-
-@pytest.fixture()
-def damaged(base: Path, tmp_path: Path) -> Path:
-    path = tmp_path / "cmu_play_fusion" / "0.1.0"
-    shutil.copytree(base, path)
-    return path
+N_EPISODES = factories.CMU_EPISODES  # of the cmu_twin fixture (tests/conftest.py): 3 per shard
 
 
 def _rewrite_raw(path: Path, record: int, fn: Callable[[bytes], bytes]) -> None:
@@ -285,12 +273,12 @@ def _record(path: Path, i: int) -> bytes:
 
 
 @pytest.mark.parametrize("case", list(RAW_CASES))
-def test_damaged_record_reads_as_through_tfds(damaged: Path, case: str) -> None:
-    _rewrite_raw(damaged, 1, RAW_CASES[case])
-    fast, ref = _pair(damaged, "cmu")
+def test_damaged_record_reads_as_through_tfds(damaged_cmu: Path, case: str) -> None:
+    _rewrite_raw(damaged_cmu, 1, RAW_CASES[case])
+    fast, ref = _pair(damaged_cmu, "cmu")
     reason, fast_takes = EXPECTED[case]
     parser = fast._fast_parser(True, None)
-    assert parser is not None and (parser.parse(_record(damaged, 1)) is not None) == fast_takes
+    assert parser is not None and (parser.parse(_record(damaged_cmu, 1)) is not None) == fast_takes
     for kw in ({}, {"images": False}, {"keys": {"action", "language_instruction"}}):
         skipped = _outcome(fast, "skip", **kw)
         _same_outcome(skipped, _outcome(ref, "skip", **kw))
@@ -302,7 +290,7 @@ def test_damaged_record_reads_as_through_tfds(damaged: Path, case: str) -> None:
     assert (whole[1].reason if isinstance(whole[1], Skip) else None) == reason
 
 
-def test_signalling_nan_keeps_its_bits(damaged: Path) -> None:
+def test_signalling_nan_keeps_its_bits(damaged_cmu: Path) -> None:
     """Floats are taken from the packed bytes, as TensorFlow's parse does: a signalling NaN (which
     a round trip through Python floats would quieten) arrives bit for bit."""
 
@@ -314,9 +302,9 @@ def test_signalling_nan_keeps_its_bits(damaged: Path) -> None:
         ex = example_pb2.Example.FromString(raw + _example_with("steps/reward", _field(2, _field(1, packed))))
         return ex.SerializeToString(deterministic=True)  # canonical again: the fast parse takes it
 
-    _rewrite_raw(damaged, 1, plant)
-    raw = _record(damaged, 1)
-    fast, ref = _pair(damaged)
+    _rewrite_raw(damaged_cmu, 1, plant)
+    raw = _record(damaged_cmu, 1)
+    fast, ref = _pair(damaged_cmu)
     parser = fast._fast_parser(False, None)
     assert parser is not None
     parsed = parser.parse(raw)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import factories
 import numpy as np
 import pytest
 import zarr
@@ -14,6 +13,7 @@ from flower_data import synth
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
 from flower_data.sources import open_source
 from flower_data.sources.zarr_store import ZarrSource
+from tests.helpers import factories
 
 EPISODES = 5
 

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from soup_factory import Soup, Spec, make_soup
 
 from flower_data.streaming import make_loader
-from flower_data.streaming.decode import AugmentParams, augment, sample_augment
+from flower_data.streaming.augment import AugmentParams, augment, sample_augment
+from tests.helpers.soup_factory import Soup, Spec, make_soup
 
 
 @pytest.fixture(scope="module")

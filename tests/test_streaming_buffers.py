@@ -7,11 +7,10 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from soup_factory import Soup, Spec, make_soup
 
 from flower_data.streaming import make_loader
-from flower_data.streaming.decode import own_batch
-from flower_data.streaming.loader import _BufferRing, release_array
+from flower_data.streaming.batch import BufferRing, own_batch, release_array
+from tests.helpers.soup_factory import Soup, Spec, make_soup
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +65,7 @@ def test_held_batches_survive_buffer_reuse(soup: Soup, workers: int) -> None:
 
 def test_ring_refills_only_released_slots() -> None:
     released = release_array(2, 3)
-    ring = _BufferRing(released, worker=1, size=3, nbytes=64)
+    ring = BufferRing(released, worker=1, size=3, nbytes=64)
     taken = [ring.take(b) for b in (1, 3, 5)]
     assert [s for s, _ in taken] == [0, 1, 2]
     slot, extra = ring.take(7)  # nothing released: a fresh buffer outside the ring

@@ -25,14 +25,14 @@ from typing import IO, Any
 import numpy as np
 import pytest
 import torch
-from soup_factory import Soup, Spec, make_soup, rewrite_member, sample_offset, stream_keys
 
-from flower_data.shards import decode_sample, sha256_file
+from flower_data.shards import iter_tar, sha256_file
 from flower_data.soup import load_soup, write_soup
 from flower_data.streaming import make_loader
-from flower_data.streaming.decode import SampleError, _fast_sample, parse_sample
+from flower_data.streaming.decode import SampleError, parse_sample
 from flower_data.streaming.partition import DatasetPartition
-from flower_data.streaming.reader import Missing, ShardReader, ShardRef, iter_tar, open_curl
+from flower_data.streaming.reader import Missing, ShardReader, ShardRef, open_curl
+from tests.helpers.soup_factory import Soup, Spec, make_soup, rewrite_member, sample_offset, stream_keys
 
 
 def _shard(s: Soup, d: str, i: int) -> Path:
@@ -179,8 +179,6 @@ def test_http_soup_with_cache_matches_local_and_counts_http_errors(tmp_path: Pat
 def test_tar_reader_drops_partial_samples_and_checks_headers(tmp_path: Path) -> None:
     import tarfile
 
-    from flower_data.streaming.reader import iter_tar
-
     s = make_soup(tmp_path, [Spec(name="d", episodes=1, steps=5, shards=1)], image_size=(8, 8))
     data = _shard(s, "d", 0).read_bytes()
     keys = s.shard_keys["d"][0]
@@ -196,17 +194,28 @@ def test_tar_reader_drops_partial_samples_and_checks_headers(tmp_path: Path) -> 
         list(iter_tar(io.BytesIO(bytes(damaged))))
 
 
-def test_parse_sample_fast_path_equals_the_format_reader_and_faults_name_the_member(tmp_path: Path) -> None:
+def test_parse_sample_fast_npy_path_equals_np_load_and_faults_name_the_member(tmp_path: Path) -> None:
+    import json
+
     s = make_soup(tmp_path, [Spec(name="d", episodes=1, steps=4, shards=1, proprio_dim=3)], image_size=(8, 8))
     with open(_shard(s, "d", 0), "rb") as f:
         raw = next(iter_tar(f))
-    assert _fast_sample(raw) is not None  # the fast path, not the fallback
-    fast, slow = parse_sample(raw), decode_sample(raw)
-    assert fast.key == slow.key == s.shard_keys["d"][0][0]
-    assert dict(fast.images) == dict(slow.images) and fast.meta == slow.meta
-    assert fast.proprio is not None and slow.proprio is not None
-    for a, b in ((fast.actions, slow.actions), (fast.actions_valid, slow.actions_valid), (fast.proprio, slow.proprio)):
-        assert a.dtype == b.dtype and np.array_equal(a, b)
+    fast = parse_sample(raw)
+    assert not fast.actions.flags.writeable  # the fast .npy path: a view of the member's bytes, not np.load's copy
+    assert fast.key == s.shard_keys["d"][0][0]
+    assert dict(fast.images) == {m[: -len(".jpg")]: v for m, v in raw.items() if m.endswith(".jpg")}
+    assert fast.meta == json.loads(raw["meta.json"])
+    for member, a in (
+        ("actions.npy", fast.actions),
+        ("actions_valid.npy", fast.actions_valid),
+        ("proprio.npy", fast.proprio),
+    ):
+        b = np.load(io.BytesIO(raw[member]), allow_pickle=False)
+        assert a is not None and a.dtype == b.dtype and np.array_equal(a, b)
+    fortran = io.BytesIO()  # not the plain header: np.load reads it
+    np.save(fortran, np.asfortranarray(fast.actions), allow_pickle=False)
+    slow = parse_sample({**raw, "actions.npy": fortran.getvalue()})
+    assert slow.actions.flags.writeable and np.array_equal(slow.actions, fast.actions)
     with pytest.raises(SampleError, match="__key__") as e:
         parse_sample({k: v for k, v in raw.items() if k != "__key__"})
     assert e.value.reason == "bad_sample"

@@ -20,13 +20,13 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from soup_factory import Soup, Spec, make_soup, rewrite_member, stream_keys
 
 from flower_data.shards import sha256_file
 from flower_data.soup import load_soup, write_soup
 from flower_data.streaming import make_loader
 from flower_data.streaming.partition import DatasetPartition
 from flower_data.streaming.reader import Missing, ShardReader, ShardRef
+from tests.helpers.soup_factory import Soup, Spec, make_soup, rewrite_member, stream_keys
 
 
 @contextlib.contextmanager

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from soup_factory import Spec, make_soup, stream_keys
 
 from flower_data.streaming import make_loader
 from flower_data.streaming.partition import DatasetPartition
+from tests.helpers.soup_factory import Spec, make_soup, stream_keys
 
 
 def _keys(loader, n: int) -> list[str]:  # type: ignore[no-untyped-def]

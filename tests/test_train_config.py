@@ -136,3 +136,30 @@ def test_pretrain_reports_a_bad_soup_without_a_traceback(tmp_path, capsys):
     (tmp_path / "bad.json").write_text('{"format": "not-a-soup"}')
     assert main([*args, "--soup", str(tmp_path / "bad.json")]) == 2
     assert "expected 'flower-soup'" in capsys.readouterr().err
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_loader_checks_and_stall_timeout_reach_the_loader(pretrain_soup, tmp_path, monkeypatch) -> None:
+    import flower_data.streaming
+    from flower_train.pretrain import main
+
+    seen: dict = {}
+
+    def fake_loader(soup, **kwargs):
+        seen.update(kwargs)
+        raise _Stop
+
+    monkeypatch.setattr(flower_data.streaming, "make_loader", fake_loader)
+    args = ["--preset", "debug", "--soup", str(pretrain_soup), "--max-steps", "1"]
+    with pytest.raises(_Stop):
+        main([*args, "--output", str(tmp_path / "a")])
+    assert seen["verify"] is True and seen["stall_timeout_s"] == 30  # the defaults: full verification
+    seen.clear()
+    with pytest.raises(_Stop):
+        main([*args, "--output", str(tmp_path / "b"), "--set", "run.verify=false", "--set", "run.stall_timeout_s=5"])
+    assert seen["verify"] is False and seen["stall_timeout_s"] == 5
+    with pytest.raises(ConfigError, match=r"run\.stall_timeout_s must be >= 1"):
+        apply_overrides(train_preset("debug"), ["run.stall_timeout_s=0"])

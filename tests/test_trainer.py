@@ -7,7 +7,6 @@ import copy
 import pytest
 import torch
 from accelerate.utils import set_seed
-from model_factories import SPACES, make_batch, make_statistics
 
 from flower_train.checkpoint import restore_rng
 from flower_train.model.flower import FlowerPolicy
@@ -15,6 +14,7 @@ from flower_train.optim import lr_at
 from flower_train.pretrain import make_accelerator
 from flower_train.train_config import TrainConfig, apply_overrides, train_preset
 from flower_train.trainer import Trainer
+from tests.helpers.model_factories import SPACES, make_batch, make_statistics
 
 N = 3  # steps before and after the checkpoint
 

@@ -1,12 +1,14 @@
 """Test-data factories: tiny synthetic twins and damaged copies of them, written in tmp_path.
 
     write_twins(tmp_path, episodes=3)                  every twin (``flower_data.synth.write_all``)
+    write_demo_twins(root)                             the twins manifests/demo.yaml reads (fixture ``demo_twins``)
     write_rlds(tmp_path, name, episodes=[...])         one RLDS twin from given / generated episodes
     edit_records(tfrecord, fn)                         rewrite a shard's tf.train.Examples in place
     corrupt_tfrecord(tfrecord, record=1, mode=...)     flip a payload byte or truncate mid-record
     bad_jpeg(), jpeg_of_size(h, w)                     image bytes for undecodable / wrong-size frames
     write_kitchen(tmp_path, episodes=[...]),           the zarr and HDF5 twins from given episodes
     write_libero_hdf5(tmp_path, episodes=[...])
+    write_cmu_twin(root)                               the RLDS twin the damage tests copy (fixture ``cmu_twin``)
 
 Damage is applied to real files written by the real libraries, so readers see exactly what a
 broken download or a buggy converter would leave.
@@ -23,10 +25,16 @@ from typing import Any, Literal
 import numpy as np
 
 from flower_data import synth
+from flower_data.manifest import load_manifest
 from flower_data.synth import TwinEpisode
 from flower_data.synth.specs import RLDS_SPECS
 
 __all__ = [
+    "CMU_EPISODES",
+    "CMU_SEED",
+    "DEMO_EPISODES",
+    "DEMO_MANIFEST",
+    "DEMO_SEED",
     "TwinEpisode",
     "bad_jpeg",
     "corrupt_tfrecord",
@@ -34,11 +42,33 @@ __all__ = [
     "jpeg_of_size",
     "replace_step",
     "shard_files",
+    "write_cmu_twin",
+    "write_demo_twins",
     "write_kitchen",
     "write_libero_hdf5",
     "write_rlds",
     "write_twins",
 ]
+
+
+REPO = Path(__file__).resolve().parents[2]
+DEMO_MANIFEST = REPO / "manifests" / "demo.yaml"
+#: Episodes and seed of the demo twins (``demo_twins``): several build tasks and shards per dataset.
+DEMO_EPISODES, DEMO_SEED = 6, 0
+#: Episodes and seed of ``cmu_twin`` (cmu_play_fusion in two shards, 3 episodes each).
+CMU_EPISODES, CMU_SEED = 6, 2
+
+
+def write_demo_twins(root: Path, episodes: int = DEMO_EPISODES, seed: int = DEMO_SEED) -> Path:
+    """The twin of every dataset of manifests/demo.yaml under ``root`` (its ``--data-root``)."""
+    for d in load_manifest(DEMO_MANIFEST, data_root=str(root)).datasets:
+        synth.write(d.name, root, episodes, seed)
+    return root
+
+
+def write_cmu_twin(root: Path) -> Path:
+    """cmu_play_fusion as RLDS, ``CMU_EPISODES`` episodes in 2 shards: the base the damage tests copy."""
+    return write_rlds(root, "cmu_play_fusion", CMU_EPISODES, seed=CMU_SEED, num_shards=2)
 
 
 def write_twins(tmp_path: Path, episodes: int = 3, seed: int = 0) -> dict[str, Path]:

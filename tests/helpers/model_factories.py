@@ -1,7 +1,7 @@
 """Factories for the model's tests and benchmarks: action spaces, statistics and batches (docs/streaming.md).
 
 Nothing here names a dataset. SPACES are the action-space registry's built-ins, as the dicts a
-soup.json carries. Kept out of the installed package; benchmarks put tests/ on sys.path to import it.
+soup.json carries. Kept out of the installed package; benchmarks put the repo root on sys.path to import it.
 """
 
 from __future__ import annotations

@@ -12,9 +12,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from soup_factory import Spec, make_soup
+from tests.helpers.soup_factory import Spec, make_soup
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def small_soup(root: Path, scale: int = 1) -> Path:

@@ -8,8 +8,10 @@ values computed independently of the loader.
 from __future__ import annotations
 
 import io
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from PIL import Image
@@ -18,6 +20,9 @@ from flower_data.action_spaces import BUILTIN_SPACES
 from flower_data.shards import ShardSample, sample_key, shard_name, write_shard
 from flower_data.soup import SoupDataset, SoupIndex, load_soup, write_soup
 from flower_data.stats import ArrayStats, DatasetStatistics
+
+if TYPE_CHECKING:
+    from flower_data.streaming import DatasetPartition
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,7 +92,7 @@ def make_soup(
     chunk_length: int = 4,
     image_size: tuple[int, int] = (32, 32),
     seed: int = 0,
-    image_fn=None,  # type: ignore[no-untyped-def]
+    image_fn: Callable[[np.random.Generator, int, int], np.ndarray] | None = None,
 ) -> Soup:
     """Write shards and soup.json under ``root``; ``image_fn(rng, h, w) -> uint8 [h, w, 3]`` draws images."""
     root = Path(root)
@@ -173,7 +178,7 @@ def make_soup(
     return Soup(path=path, index=load_soup(path), truth=truth, shard_keys=shard_keys)
 
 
-def stream_keys(soup: Soup, part, positions) -> list[str]:  # type: ignore[no-untyped-def]
+def stream_keys(soup: Soup, part: DatasetPartition, positions: Iterable[int]) -> list[str]:
     """Independent of the reader: the ``dataset/key`` at each stream position of a DatasetPartition."""
     name = soup.index.datasets[part.dataset].name
     out = []
