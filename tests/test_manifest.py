@@ -38,6 +38,17 @@ def _write(tmp_path: Path, doc: dict) -> Path:
     return p
 
 
+def _refused(path, needles, prefix=""):
+    """``load_manifest(path)`` fails with a message that starts with the file (then ``prefix``)
+    and holds every needle."""
+    with pytest.raises(ManifestError) as err:
+        load_manifest(path, env={})
+    msg = str(err.value)
+    assert msg.startswith(f"{path}{prefix}"), msg
+    for needle in needles:
+        assert needle in msg, (needle, msg)
+
+
 def _doc(*entries, **top):
     d = {"name": "t", "datasets": list(entries) or [_entry()]}
     d.update(top)
@@ -100,13 +111,7 @@ def test_frozen_records(tmp_path):
     ],
 )
 def test_bad_manifest_names_the_field(tmp_path, doc, needles):
-    path = _write(tmp_path, doc)
-    with pytest.raises(ManifestError) as err:
-        load_manifest(path, env={})
-    msg = str(err.value)
-    assert msg.startswith(str(path)), msg
-    for needle in needles:
-        assert needle in msg, (needle, msg)
+    _refused(_write(tmp_path, doc), needles)
 
 
 def test_missing_path_and_unresolved_variable(tmp_path):
@@ -337,13 +342,7 @@ def test_yaml_nesting_and_huge_integers_are_refused(tmp_path):
     ids=["top", "entry", "flow"],
 )
 def test_duplicate_yaml_keys_are_refused(tmp_path, text, needles):
-    path = _write_text(tmp_path, text)
-    with pytest.raises(ManifestError) as err:
-        load_manifest(path, env={})
-    msg = str(err.value)
-    assert msg.startswith(f"{path}: "), msg
-    for needle in needles:
-        assert needle in msg, (needle, msg)
+    _refused(_write_text(tmp_path, text), needles, prefix=": ")
 
 
 def test_error_messages_quote_at_most_a_few_hundred_characters(tmp_path):
@@ -378,13 +377,7 @@ def test_error_messages_quote_at_most_a_few_hundred_characters(tmp_path):
     ids=["newline", "_build", "plots", "PLOTS", "long", "space_newline", "space_int", "case_duplicate"],
 )
 def test_bad_names_are_refused(tmp_path, doc, needles):
-    path = _write(tmp_path, doc)
-    with pytest.raises(ManifestError) as err:
-        load_manifest(path, env={})
-    msg = str(err.value)
-    assert msg.startswith(str(path)), msg
-    for needle in needles:
-        assert needle in msg, (needle, msg)
+    _refused(_write(tmp_path, doc), needles)
 
 
 def test_reserved_names_cover_what_the_build_writes_at_the_soup_root():
@@ -426,10 +419,4 @@ def test_reserved_names_cover_what_the_build_writes_at_the_soup_root():
 def test_numbers_out_of_bounds_are_refused(tmp_path, doc, needles):
     """Values the build cannot use (shares summing to inf, a seed numpy refuses, a chunk or image
     too large to allocate) fail the check, with the bound in the message."""
-    path = _write(tmp_path, doc)
-    with pytest.raises(ManifestError) as err:
-        load_manifest(path, env={})
-    msg = str(err.value)
-    assert msg.startswith(str(path)), msg
-    for needle in needles:
-        assert needle in msg, (needle, msg)
+    _refused(_write(tmp_path, doc), needles)

@@ -3,22 +3,11 @@ connections) and remote reading with a cache."""
 
 from __future__ import annotations
 
-import contextlib
-import functools
-import http.server
 import io
 import itertools
 import logging
-import os
 import shutil
 import socket
-import subprocess
-import sys
-import threading
-import time
-import urllib.request
-from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -26,34 +15,18 @@ import numpy as np
 import pytest
 import torch
 
-from flower_data.shards import iter_tar, sha256_file
-from flower_data.soup import load_soup, write_soup
+from flower_data.shards import iter_tar
+from flower_data.soup import load_soup
 from flower_data.streaming import make_loader
 from flower_data.streaming.decode import SampleError, parse_sample
 from flower_data.streaming.partition import DatasetPartition
 from flower_data.streaming.reader import Missing, ShardReader, ShardRef, open_curl
-from tests.helpers.soup_factory import Soup, Spec, make_soup, rewrite_member, sample_offset, stream_keys
+from tests.helpers.servers import serve
+from tests.helpers.soup_factory import Soup, Spec, make_soup, reindex, rewrite_member, sample_offset, stream_keys
 
 
 def _shard(s: Soup, d: str, i: int) -> Path:
     return s.path.parent / s.index.dataset(d).shards[i].name
-
-
-def _reindex(s: Soup) -> None:
-    """Rewrite soup.json's shard sizes and SHA-256 from the files: damage the index agrees with (a
-    converter's fault, not a flipped bit), which only the decode-level checks can catch."""
-    idx = load_soup(s.path)
-    datasets = tuple(
-        replace(
-            d,
-            shards=tuple(
-                replace(x, bytes=(s.path.parent / x.name).stat().st_size, sha256=sha256_file(s.path.parent / x.name))
-                for x in d.shards
-            ),
-        )
-        for d in idx.datasets
-    )
-    write_soup(s.path, replace(idx, datasets=datasets))
 
 
 def test_faults_are_counted_by_reason_skipped_and_warned_once(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -67,7 +40,7 @@ def test_faults_are_counted_by_reason_skipped_and_warned_once(tmp_path: Path, ca
     cut = sample_offset(path1, k1[15]) + 100  # inside sample 15's first header: 15..19 are lost
     path1.write_bytes(path1.read_bytes()[:cut])
     bad.update({k: "truncated_tar" for k in k1[15:]})
-    _reindex(s)
+    reindex(s)
 
     loader = make_loader(str(s.path), batch_size=9, train=False, shuffle_buffer=6)
     with caplog.at_level(logging.WARNING, logger="flower_data.streaming"):
@@ -124,30 +97,6 @@ def test_remote_read_retries_where_it_helps(tmp_path: Path) -> None:
     assert [getattr(i, "reason", None) for i in items] == ["http_error"] * 3 and "503" in (error or "")
 
 
-@contextlib.contextmanager
-def http_server(root: Path) -> Iterator[str]:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "http.server", "--bind", "127.0.0.1", str(port), "--directory", str(root)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(100):
-            try:
-                urllib.request.urlopen(url + "/soup.json", timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.05)
-        yield url
-    finally:
-        os.kill(proc.pid, 15)
-        proc.wait(timeout=10)
-
-
 def test_http_soup_with_cache_matches_local_and_counts_http_errors(tmp_path: Path) -> None:
     s = make_soup(
         tmp_path / "soup",
@@ -156,7 +105,7 @@ def test_http_soup_with_cache_matches_local_and_counts_http_errors(tmp_path: Pat
     )
     local = list(itertools.islice(make_loader(str(s.path), batch_size=8, seed=3), 6))
     shard_bytes = [x.bytes for d in s.index.datasets for x in d.shards]
-    with http_server(s.path.parent) as url:
+    with serve(s.path.parent) as url:
         assert load_soup(url).shard_urls("a")[0].startswith("http://127.0.0.1")
         limit = 2 * max(shard_bytes)
         cache = tmp_path / "cache"
@@ -244,41 +193,6 @@ def test_reader_reuses_the_open_shard_for_runs_that_follow_on(tmp_path: Path) ->
     reader.close()
 
 
-@contextlib.contextmanager
-def stalling_server(root: Path, stall: dict[str, int]) -> Iterator[str]:
-    """Serves ``root`` on 127.0.0.1 (a free port). For a path in ``stall`` it sends the headers (the
-    whole Content-Length) and that many bytes of the body, then goes silent until the server stops."""
-    stop = threading.Event()
-
-    class Handler(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, *args: object) -> None:
-            pass
-
-        def do_GET(self) -> None:
-            cut = stall.get(self.path.lstrip("/"))
-            if cut is None:
-                super().do_GET()
-                return
-            data = (root / self.path.lstrip("/")).read_bytes()
-            self.send_response(200)
-            self.send_header("Content-Length", str(len(data)))
-            self.end_headers()
-            self.wfile.write(data[:cut])
-            self.wfile.flush()
-            stop.wait(120)  # silent: the client has to give up by itself
-
-    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(root)))
-    thread = threading.Thread(target=srv.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{srv.server_address[1]}"
-    finally:
-        stop.set()
-        srv.shutdown()
-        srv.server_close()
-        thread.join(10)
-
-
 @pytest.mark.timeout(60)  # today's failure: the loader waits on the stalled server forever
 @pytest.mark.parametrize("cached", [False, True])
 def test_a_stalled_server_is_given_up_on_and_its_samples_counted(tmp_path: Path, cached: bool) -> None:
@@ -289,7 +203,7 @@ def test_a_stalled_server_is_given_up_on_and_its_samples_counted(tmp_path: Path,
     # Streamed, samples 0-4 arrive and are used; a cached shard is used only whole, so none of it is.
     lost = set(k0) if cached else set(k0[5:])
     kw: dict[str, Any] = {"cache_dir": str(tmp_path / "cache")} if cached else {}
-    with stalling_server(s.path.parent, {name: cut}) as url:
+    with serve(s.path.parent, {name: cut}) as url:
         loader = make_loader(
             f"{url}/soup.json",
             batch_size=20 - len(lost),  # every good sample of the epoch, so the epoch's one window is read once

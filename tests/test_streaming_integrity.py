@@ -4,16 +4,11 @@ streamed and cached), and sample values against the contract."""
 from __future__ import annotations
 
 import contextlib
-import functools
-import http.server
 import io
 import itertools
 import logging
 import os
 import tarfile
-import threading
-from collections.abc import Iterator
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -22,46 +17,11 @@ import pytest
 import torch
 
 from flower_data.shards import sha256_file
-from flower_data.soup import load_soup, write_soup
 from flower_data.streaming import make_loader
 from flower_data.streaming.partition import DatasetPartition
 from flower_data.streaming.reader import Missing, ShardReader, ShardRef
-from tests.helpers.soup_factory import Soup, Spec, make_soup, rewrite_member, stream_keys
-
-
-@contextlib.contextmanager
-def serve(root: Path) -> Iterator[str]:
-    """A static file server for ``root`` on 127.0.0.1 (a free port), stopped on exit."""
-
-    class Quiet(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, *args: object) -> None:
-            pass
-
-    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Quiet, directory=str(root)))
-    thread = threading.Thread(target=srv.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{srv.server_address[1]}"
-    finally:
-        srv.shutdown()
-        srv.server_close()
-        thread.join(10)
-
-
-def reindex(s: Soup) -> None:
-    """Rewrite soup.json's shard sizes and SHA-256 from the files (damage the index agrees with)."""
-    idx = load_soup(s.path)
-    root = s.path.parent
-    datasets = tuple(
-        replace(
-            d,
-            shards=tuple(
-                replace(x, bytes=(root / x.name).stat().st_size, sha256=sha256_file(root / x.name)) for x in d.shards
-            ),
-        )
-        for d in idx.datasets
-    )
-    write_soup(s.path, replace(idx, datasets=datasets))
+from tests.helpers.servers import serve
+from tests.helpers.soup_factory import Soup, Spec, make_soup, reindex, rewrite_member, stream_keys
 
 
 def _shard(s: Soup, i: int) -> Path:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image
 
 from flower_data.action_spaces import BUILTIN_SPACES
-from flower_data.shards import ShardSample, sample_key, shard_name, write_shard
+from flower_data.shards import ShardSample, sample_key, sha256_file, shard_name, write_shard
 from flower_data.soup import SoupDataset, SoupIndex, load_soup, write_soup
 from flower_data.stats import ArrayStats, DatasetStatistics
 
@@ -223,3 +223,20 @@ def sample_offset(shard: str | Path, key: str) -> int:
             if info.name.startswith(key + "."):
                 return info.offset
     raise KeyError(key)
+
+
+def reindex(soup: Soup) -> None:
+    """Rewrite soup.json's shard sizes and SHA-256 from the files: damage the index agrees with (a
+    converter's fault, not a flipped bit), which only the decode-level checks can catch."""
+    idx = load_soup(soup.path)
+    root = soup.path.parent
+    datasets = tuple(
+        replace(
+            d,
+            shards=tuple(
+                replace(x, bytes=(root / x.name).stat().st_size, sha256=sha256_file(root / x.name)) for x in d.shards
+            ),
+        )
+        for d in idx.datasets
+    )
+    write_soup(soup.path, replace(idx, datasets=datasets))
