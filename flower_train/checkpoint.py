@@ -45,6 +45,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from flower_data.atomic import write_json_atomic
+
 CHECKPOINTS = "checkpoints"
 META = "meta.json"
 _NAME = re.compile(r"^step-(\d{8})$")
@@ -74,15 +76,10 @@ def checkpoint_name(step: int) -> str:
     return f"step-{step:08d}"
 
 
-def write_json_atomic(path: str | Path, obj: Any) -> None:
-    """Write JSON to a temp name in the same folder, fsync, then rename over `path`."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True, default=_json_default)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def write_run_json(path: str | Path, obj: Any) -> None:
+    """A run file (meta.json, loader and RNG states, config.json): the one atomic JSON writer,
+    indented, with numpy scalars and arrays as plain JSON."""
+    write_json_atomic(path, obj, indent=1, default=_json_default)
 
 
 def _json_default(o: Any) -> Any:
@@ -297,8 +294,8 @@ def save_checkpoint(
         tmp.mkdir()
     accelerator.wait_for_everyone()
     accelerator.save_state(str(tmp), safe_serialization=True)
-    write_json_atomic(tmp / f"loader_rank{rank}.json", dict(loader_state))
-    write_json_atomic(tmp / f"rng_rank{rank}.json", capture_rng())
+    write_run_json(tmp / f"loader_rank{rank}.json", dict(loader_state))
+    write_run_json(tmp / f"rng_rank{rank}.json", capture_rng())
     if ema_state is not None and accelerator.is_main_process:
         from safetensors.torch import save_file
 
@@ -314,7 +311,7 @@ def save_checkpoint(
         meta = {"step": step, "world_size": world, "files": files, "checksums": _checksums(tmp, files)}
         meta |= {"time": time.time(), "complete": True}
         meta.update(extra or {})
-        write_json_atomic(tmp / META, meta)
+        write_run_json(tmp / META, meta)
         if final.exists():  # the same step saved again (a resumed run ending where it started)
             shutil.rmtree(final)
         os.replace(tmp, final)

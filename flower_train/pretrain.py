@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from flower_train.checkpoint import CheckpointError, list_checkpoints, resolve_resume, write_json_atomic
+from flower_train.checkpoint import CheckpointError, list_checkpoints, resolve_resume, write_run_json
 from flower_train.metrics import PLOT, plot_metrics, read_metrics, truncate_metrics
 from flower_train.train_config import ConfigError, TrainConfig, apply_overrides, config_diff, to_dict, train_preset
 
@@ -189,7 +189,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
         )
     if main:
         record = {"preset": preset, "soup": soup_path, "world_size": world, **cfg_dict}
-        write_json_atomic(run_dir / "config.json", record)
+        write_run_json(run_dir / "config.json", record)
 
     space_names = [s.name for s in soup.action_spaces]
     set_seed(run.seed)  # identical initial weights on every rank

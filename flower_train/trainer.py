@@ -30,7 +30,7 @@ import torch
 from accelerate.utils import set_seed
 from tqdm.auto import tqdm
 
-from flower_train.checkpoint import load_checkpoint, load_ema, restore_rng, save_checkpoint, write_json_atomic
+from flower_train.checkpoint import load_checkpoint, load_ema, restore_rng, save_checkpoint, write_run_json
 from flower_train.ema import EMA
 from flower_train.metrics import MetricsWriter
 from flower_train.optim import build_optimizers, lr_at, set_lr
@@ -364,7 +364,7 @@ class Trainer:
             with self.ema.swapped_in() if self.ema is not None else contextlib.nullcontext():
                 self.policy.save_pretrained(tmp)
             training = {"step": self.step, "ema": self.ema is not None, "run": str(run_dir)}
-            write_json_atomic(tmp / "training.json", training)
+            write_run_json(tmp / "training.json", training)
             shutil.rmtree(final, ignore_errors=True)
             os.replace(tmp, final)
         return final

@@ -27,7 +27,7 @@ import pytest
 
 import flower_data.build.ray_executor as ray_executor
 import flower_data.build.write_pass as write_pass
-from flower_data import synth
+from flower_data import atomic, synth
 from flower_data.build.driver import BuildResult, run_build
 from flower_data.build.executors import LocalExecutor
 from flower_data.build.plan import BuildContext, BuildError, BuildOptions
@@ -191,7 +191,7 @@ def test_leftover_temps_of_the_builds_own_writers_are_removed(soup_src: Path) ->
     ref = tree_digest(a)
     left = [
         "arm_a/.arm_a-train-000000.tar.4242.0badcafe.tmp",  # write_shard of a killed worker
-        "arm_a/.dataset_statistics.json.4242.tmp",  # atomic_write_json
+        "arm_a/.dataset_statistics.json.4242.tmp",  # write_json_atomic
         "_build/stats/arm_a/.arm_a-00001.json.4242.tmp",  # a statistics part on a full disk
         "_build/done/arm_b/.arm_b-00000.json.4242.tmp",  # a completion record
         ".soup.json.4242.0badcafe.tmp",  # write_soup
@@ -220,10 +220,8 @@ def test_an_output_that_cannot_be_created_is_one_line_naming_it(
     assert lines == [f"build_soup: error: cannot write {out}: [Errno 20] Not a directory"]
 
 
-def _disk_full_write_text(self: Path, data: str, *args: Any, **kwargs: Any) -> int:
-    """Path.write_text on a full disk: part of the data lands, then the write fails (naming no file)."""
-    with open(self, "w") as f:
-        f.write(data[: len(data) // 2])
+def _disk_full_fsync(fd: int) -> None:
+    """os.fsync on a full disk: the data written so far cannot be placed (the error names no file)."""
     raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
 
@@ -231,7 +229,7 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temp(
     soup_src: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     out = soup_src / "soup"
-    monkeypatch.setattr(Path, "write_text", _disk_full_write_text)
+    monkeypatch.setattr(atomic.os, "fsync", _disk_full_fsync)
     rc, lines, err = main(soup_src, out, capsys=capsys)
     assert rc == 2 and "Traceback" not in err
     part = out / "_build" / "stats" / "arm_a" / "arm_a-00000.json"

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from flower_data.atomic import write_json_atomic
 from flower_data.build.executors import Executor, in_order
 from flower_data.build.output import (
     STATS_FILE,
-    atomic_write_json,
     clash_message,
     inspect_output,
     ledger_path,
@@ -159,7 +159,7 @@ def run_build(
         clash = sorted(p for p in (out / s for s in planned[n]) if p in found.foreign)
         if clash:
             raise BuildError(clash_message(out, clash[0]))
-        atomic_write_json(ledger_path(out, n), {"dataset": n, "shards": sorted(found.owned[n] | planned[n])})
+        write_json_atomic(ledger_path(out, n), {"dataset": n, "shards": sorted(found.owned[n] | planned[n])})
     records: dict[int, dict[str, Any]] = {}
     phases["statistics"] = time.perf_counter() - t_start - sum(phases.values())
     for i, rec in executor.map(timed_write_task, ctx, plans, "write"):
@@ -198,8 +198,8 @@ def run_build(
         removed = remove_stale(out, n, keep, found.owned[n] | planned[n], found.foreign)
         if removed:
             log(f"  {n}: removed {len(removed)} stale file(s) from an earlier build")
-        atomic_write_json(ledger_path(out, n), {"dataset": n, "shards": sorted(keep)})
-        atomic_write_json(out / n / STATS_FILE, statistics.to_openvla_dict(n), indent=2)
+        write_json_atomic(ledger_path(out, n), {"dataset": n, "shards": sorted(keep)})
+        write_json_atomic(out / n / STATS_FILE, statistics.to_openvla_dict(n), indent=2)
         soup_datasets.append(
             SoupDataset(
                 name=n,

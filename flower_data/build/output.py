@@ -15,9 +15,7 @@ still fails the build.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import re
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
@@ -36,30 +34,8 @@ STATS_FILE = "dataset_statistics.json"
 TOP_FILES = ("soup.json", "report.md")
 #: Report plots (``report.py``) and their temporary files (``.<stem>.<pid>.tmp.png``).
 _PLOT = re.compile(r"(actions_.+|contact_sheet)\.png|\.(actions_.+|contact_sheet)\.\d+\.tmp\.png")
-#: Temporary files of ``atomic_write_json`` (``.<name>.<pid>.tmp``), the only writer in the state dir.
+#: Temporary files of ``flower_data.atomic.write_json_atomic`` (``.<name>.<pid>.tmp``), the only writer in the state dir.
 _STATE_TEMP = re.compile(r"\..+\.json\.\d+\.tmp")
-
-
-def atomic_write_json(path: Path, obj: Any, *, indent: int | None = None) -> None:
-    """Write ``obj`` as sorted-key JSON (compact, or indented by ``indent``) via a temporary file and rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
-    text = (
-        json.dumps(obj, sort_keys=True, separators=(",", ":"))
-        if indent is None
-        else json.dumps(obj, indent=indent, sort_keys=True)
-    )
-    try:
-        tmp.write_text(text + "\n")
-        os.replace(tmp, path)
-    except BaseException as e:
-        # A failed write (a full disk) leaves no temporary file behind and names the file: the
-        # error of a write to an open file names none.
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
-        if isinstance(e, OSError) and e.filename is None and e.errno is not None:
-            raise OSError(e.errno, e.strerror, str(path)) from e
-        raise
 
 
 def read_json(path: Path) -> Any | None:
@@ -76,7 +52,7 @@ def ledger_path(output: Path, dataset: str) -> Path:
 
 def _temp_of(name: str, targets: Collection[str]) -> bool:
     """``name`` is a temporary file of the build's atomic writers for one of ``targets``
-    (``.<target>.<pid>[.<random>].tmp``: write_shard, write_soup, atomic_write_json, the report)."""
+    (``.<target>.<pid>[.<random>].tmp``: write_shard, write_soup, write_json_atomic, the report)."""
     if not (name.startswith(".") and name.endswith(".tmp")):
         return False
     return any(name[i] == "." and name[1:i] in targets for i in range(2, len(name) - 4))

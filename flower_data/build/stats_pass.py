@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from flower_data.build.output import atomic_write_json, read_json
+from flower_data.atomic import write_json_atomic
+from flower_data.build.output import read_json
 from flower_data.build.plan import BUILD_FORMAT, STATE_DIR, BuildContext, BuildError, BuildTask, digest
 from flower_data.build.reading import read_keys, task_source
 from flower_data.episode import Episode, EpisodeError, Skip
@@ -134,5 +135,5 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
         "episodes": kept,
         "skips": skips,
     }
-    atomic_write_json(cache, part)
+    write_json_atomic(cache, part)
     return part

@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from flower_data.atomic import write_json_atomic
 from flower_data.build.frames import declared_frame_sizes, encode_frames
-from flower_data.build.output import atomic_write_json, read_json
+from flower_data.build.output import read_json
 from flower_data.build.plan import STATE_DIR, BuildContext, BuildTask, digest
 from flower_data.build.reading import read_keys, task_source
 from flower_data.build.stats_pass import stats_fingerprint
@@ -252,5 +253,5 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
         "skips": [asdict(s) for s in skips],
         "hist": hist.tolist(),
     }
-    atomic_write_json(record_path(out, task), rec)
+    write_json_atomic(record_path(out, task), rec)
     return {**rec, "reused": False}
