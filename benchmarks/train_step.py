@@ -110,7 +110,9 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit("--gpu: no CUDA device visible")
         preset, steps, workers = "flower", args.steps or 60, args.workers or [8]
         sets = ["model.vlm_weights=none", "run.precision=bf16", f"run.batch_size={args.batch_size}"]
-        sets += [f"optim.grad_accum={args.grad_accum}", "run.save_every=1000000", *args.set]
+        # The micro-batch and accumulation as given (not derived from the preset's run.global_batch_size).
+        sets += ["run.global_batch_size=none", f"optim.grad_accum={args.grad_accum}", "run.save_every=1000000"]
+        sets += args.set
         device = torch.cuda.get_device_name(0)
     else:
         import platform

@@ -6,6 +6,8 @@ On dims where ``mask`` is True and ``q01 < q99``::
 
 (OpenVLA's and Octo's bounds-q99 rule). Dims with ``q01 == q99`` (constant in the data) map to 0;
 dims where ``mask`` is False (grippers, kept absolute 0/1) pass through untouched, constant or not.
+OpenVLA instead zeroes a dim only where ``min == max`` (masked or not), so a dim constant on all but
+under 1% of its values goes to -1/+1 there and to 0 here (docs/formats.md).
 
 ``unnormalize`` inverts this exactly (up to float rounding) for values inside ``[q01, q99]``.
 Values outside were clipped to -1 or 1 and come back as ``q01`` or ``q99 + 1e-8``: what was

@@ -444,14 +444,21 @@ class DatasetStatistics:
         )
 
     def to_openvla_dict(self, dataset: str) -> dict[str, Any]:
-        """``{dataset: {"action": {mean, std, max, min, q01, q99, mask}, "proprio": {mean, std, max,
-        min, q01, q99}, "num_transitions", "num_trajectories"}}`` as OpenVLA's and Octo's
-        ``dataset_statistics.json`` hold it. Without proprio, ``proprio`` is left out."""
-        entry: dict[str, Any] = {"action": self.action.to_dict()}
+        """``{dataset: {"action": {mean, std, max, min, q01, q99, p01, p99, mask}, "proprio": {mean,
+        std, max, min, q01, q99, p01, p99}, "num_transitions", "num_trajectories"}}``: the layout of a
+        ``dataset_statistics.json``. OpenVLA reads the 1st/99th percentiles as ``q01``/``q99``, Octo as
+        ``p01``/``p99``; both pairs are written, with the same values. Without proprio, ``proprio`` is
+        left out."""
+        entry: dict[str, Any] = {"action": _with_octo_keys(self.action.to_dict())}
         if self.proprio is not None:
-            p = self.proprio.to_dict()
+            p = _with_octo_keys(self.proprio.to_dict())
             del p["mask"]
             entry["proprio"] = p
         entry["num_transitions"] = self.num_transitions
         entry["num_trajectories"] = self.num_trajectories
         return {dataset: entry}
+
+
+def _with_octo_keys(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` with Octo's ``p01``/``p99`` next to OpenVLA's ``q01``/``q99`` (same values)."""
+    return {**d, "p01": list(d["q01"]), "p99": list(d["q99"])}

@@ -28,7 +28,16 @@ import torch
 
 from flower_train.checkpoint import CheckpointError, list_checkpoints, resolve_resume, write_run_json
 from flower_train.metrics import PLOT, plot_metrics, read_metrics, truncate_metrics
-from flower_train.train_config import ConfigError, TrainConfig, apply_overrides, config_diff, to_dict, train_preset
+from flower_train.train_config import (
+    ConfigError,
+    TrainConfig,
+    apply_overrides,
+    config_diff,
+    effective_batch,
+    resolve_batch,
+    to_dict,
+    train_preset,
+)
 
 # Keys that may change between a run and its resumption without breaking exactness of what follows.
 RESUMABLE_CHANGES = {"run.max_steps", "run.keep_last", "run.save_every", "run.log_every", "run.tensorboard", "run.plot"}
@@ -170,7 +179,13 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
     acc = make_accelerator(cfg, run_dir)
     check_world_size(acc.num_processes)
     rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
+    cfg = resolve_batch(cfg, world)  # run.global_batch_size -> optim.grad_accum for this world size
     run, optim = cfg.run, cfg.optim
+    if main:
+        _say(
+            f"effective batch {effective_batch(cfg, world)} samples per optimiser step = run.batch_size "
+            f"{run.batch_size} × optim.grad_accum {optim.grad_accum} × {world} process(es)"
+        )
 
     soup = load_soup(soup_path)
     if soup.chunk_length != cfg.model.chunk_length:
@@ -189,6 +204,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
         )
     if main:
         record = {"preset": preset, "soup": soup_path, "world_size": world, **cfg_dict}
+        record["effective_batch_size"] = effective_batch(cfg, world)
         write_run_json(run_dir / "config.json", record)
 
     space_names = [s.name for s in soup.action_spaces]

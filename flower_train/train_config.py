@@ -105,7 +105,8 @@ class OptimConfig:
     vlm: OptimizerConfig
     """The VLM (vision tower, projection, text encoder)."""
     grad_accum: int = 1
-    """Micro-batches per optimiser step (per process)."""
+    """Micro-batches per optimiser step (per process). With run.global_batch_size set it is derived
+    from it for the world size at hand (`resolve_batch`); leave it at 1 then."""
     no_decay_on_vlm: bool = False
     """Also exempt the VLM's biases/norms/embeddings from weight decay (paper: decay applied to all of it)."""
     ema_decay: float | None = None
@@ -123,7 +124,11 @@ class RunConfig:
     """Batch, length, loader, precision, logging and checkpointing of one run."""
 
     batch_size: int
-    """Samples per process per micro-step; global batch = batch_size * grad_accum * processes."""
+    """Samples per process per micro-step (the micro-batch); global batch = batch_size * grad_accum * processes."""
+    global_batch_size: int | None = None
+    """Samples per optimiser step over all processes and accumulation steps. Set, it fixes
+    optim.grad_accum = global_batch_size / (batch_size * processes) for the world size at hand (a
+    ConfigError when that is not a whole number); None = optim.grad_accum as given."""
     max_steps: int
     """Optimiser steps to train for."""
     seed: int = 0
@@ -160,6 +165,8 @@ class RunConfig:
         for name in ("batch_size", "max_steps", "log_every", "save_every", "keep_last"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"run.{name} must be >= 1, got {getattr(self, name)}")
+        if self.global_batch_size is not None and self.global_batch_size < 1:
+            raise ConfigError(f"run.global_batch_size must be >= 1 or None, got {self.global_batch_size}")
         if self.stall_timeout_s < 1:
             raise ConfigError(f"run.stall_timeout_s must be >= 1, got {self.stall_timeout_s}")
         if self.num_workers < 0:
@@ -180,7 +187,42 @@ class TrainConfig:
     """Batch, steps, loader, logging, checkpoints."""
 
 
-def _paper_optim(grad_accum: int) -> OptimConfig:
+def resolve_batch(cfg: TrainConfig, world_size: int) -> TrainConfig:
+    """The config with optim.grad_accum derived from run.global_batch_size for `world_size` processes.
+
+    run.batch_size stays the per-process micro-batch; grad_accum = global / (batch_size * world_size)
+    must be a whole number. With global_batch_size None the config is returned unchanged.
+    """
+    if world_size < 1:
+        raise ConfigError(f"world size must be >= 1, got {world_size}")
+    run = cfg.run
+    target = run.global_batch_size
+    if target is None:
+        return cfg
+    per_micro = run.batch_size * world_size
+    if target % per_micro:
+        raise ConfigError(
+            f"run.global_batch_size={target} is not a whole number of micro-steps of run.batch_size "
+            f"{run.batch_size} × {world_size} processes = {per_micro} samples; set run.batch_size so that "
+            f"run.batch_size × processes divides {target}, or --set run.global_batch_size=none to use "
+            f"optim.grad_accum as given"
+        )
+    accum = target // per_micro
+    if cfg.optim.grad_accum not in (1, accum):
+        raise ConfigError(
+            f"optim.grad_accum={cfg.optim.grad_accum} conflicts with run.global_batch_size={target} "
+            f"(which gives {accum} on {world_size} processes of {run.batch_size}); set one of them "
+            f"(--set run.global_batch_size=none to use optim.grad_accum)"
+        )
+    return dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, grad_accum=accum))
+
+
+def effective_batch(cfg: TrainConfig, world_size: int) -> int:
+    """Samples per optimiser step: run.batch_size × optim.grad_accum × world_size."""
+    return cfg.run.batch_size * cfg.optim.grad_accum * world_size
+
+
+def _paper_optim() -> OptimConfig:
     # The paper's pretraining run: FlowT 1e-5 -> 1e-4 -> 1e-5 over [0.01, 0.39, 0.6] of 600k;
     # VLM 1e-7 -> 1e-5 -> 1e-6 over [0.1, 0.3, 0.6]. Betas and clipping follow the released code.
     return OptimConfig(
@@ -196,7 +238,6 @@ def _paper_optim(grad_accum: int) -> OptimConfig:
             betas=(0.9, 0.99),
             schedule=ScheduleConfig(total_steps=600_000, phases=(0.1, 0.3, 0.6), init_scale=0.01, final_scale=0.1),
         ),
-        grad_accum=grad_accum,
     )
 
 
@@ -205,10 +246,21 @@ def train_preset(name: str) -> TrainConfig:
     from flower_train.model.config import model_preset
 
     if name == "flower":
+        # The paper: "batch size 256 and 4 gradient accumulation steps to achieve a batch size of 1024"
+        # on 4 GPUs. We read 1024 as the samples of one optimiser step: 256 per process, and the
+        # accumulation follows from the world size (4 GPUs: 1; 1 GPU: 4). The schedule spans 600k
+        # steps; the paper stopped at ~350k-360k (--max-steps 360000).
         return TrainConfig(
             model=model_preset("flower"),
-            optim=_paper_optim(grad_accum=4),
-            run=RunConfig(batch_size=256, max_steps=600_000, num_workers=8, log_every=50, save_every=5000),
+            optim=_paper_optim(),
+            run=RunConfig(
+                batch_size=256,
+                global_batch_size=1024,
+                max_steps=600_000,
+                num_workers=8,
+                log_every=50,
+                save_every=5000,
+            ),
         )
     if name == "debug":
         # The paper's shape of schedule compressed to the run's own length, with peaks high enough that

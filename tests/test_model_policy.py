@@ -249,7 +249,7 @@ def test_debug_preset_learns_a_fixed_batch():
     opt = torch.optim.AdamW(p.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(0)
     p.train()
-    for _ in range(25):
+    for _ in range(40):  # uniform t (the default) weights the hard ends more than logit-normal
         loss = p(batch, generator=g)["loss"]
         opt.zero_grad()
         loss.backward()

@@ -175,9 +175,14 @@ def test_statistics_layouts() -> None:
     assert list(ov) == ["bridge_dataset"]
     e = ov["bridge_dataset"]
     assert set(e) == {"action", "proprio", "num_transitions", "num_trajectories"}
-    assert set(e["action"]) == {"mean", "std", "max", "min", "q01", "q99", "mask"}
+    # OpenVLA's q01/q99 and Octo's p01/p99: the same percentiles under both loaders' keys.
+    assert set(e["action"]) == {"mean", "std", "max", "min", "q01", "q99", "p01", "p99", "mask"}
     assert e["action"]["mask"] == [True] * 6 + [False]
-    assert set(e["proprio"]) == {"mean", "std", "max", "min", "q01", "q99"}
+    assert set(e["proprio"]) == {"mean", "std", "max", "min", "q01", "q99", "p01", "p99"}
+    for part, stats in (("action", st.action), ("proprio", st.proprio)):
+        assert stats is not None
+        assert e[part]["q01"] == e[part]["p01"] == list(stats.q01)
+        assert e[part]["q99"] == e[part]["p99"] == list(stats.q99)
     assert e["num_transitions"] == 50 and e["num_trajectories"] == 5
     assert DatasetStatistics.from_dict(json.loads(json.dumps(st.to_dict()))) == st
     no_p = make_index().datasets[1].statistics.to_openvla_dict("kitchen")["kitchen"]

@@ -209,6 +209,11 @@ def test_dataset_statistics() -> None:
     assert arr["q01"].dtype == np.float32 and arr["mask"].tolist() == mask
     ov = st.to_openvla_dict("d")["d"]
     assert ov["action"]["q99"] == list(st.action.q99) and ov["proprio"]["min"] == list(p.min(0))
+    # Octo's names for the same percentiles, computed here independently of the sketch's q01/q99 keys.
+    np.testing.assert_allclose(ov["action"]["p01"], np.quantile(a, 0.01, axis=0), atol=2 * 8 / (NBINS - 2))
+    assert ov["action"]["p01"] == ov["action"]["q01"] and ov["action"]["p99"] == ov["action"]["q99"]
+    assert ov["proprio"]["p01"] == ov["proprio"]["q01"] and ov["proprio"]["p99"] == ov["proprio"]["q99"]
+    assert "p01" not in st.action.to_dict()  # the soup index keeps one name per value
     assert ArrayStats.from_dict(st.action.to_dict()) == st.action
     with pytest.raises(ValueError, match="proprio rows"):
         DatasetStatistics.from_running(action=ra, action_mask=mask, proprio=RunningStats(4), num_trajectories=1)

@@ -12,7 +12,9 @@ from flower_train.train_config import (
     ScheduleConfig,
     apply_overrides,
     config_diff,
+    effective_batch,
     leaf_keys,
+    resolve_batch,
     to_dict,
     train_preset,
 )
@@ -25,8 +27,42 @@ def test_flower_preset_is_the_paper_table() -> None:
     assert f.lr * f.schedule.init_scale == pytest.approx(1e-5) and f.lr * f.schedule.final_scale == pytest.approx(1e-5)
     assert (v.lr, v.weight_decay, v.schedule.phases, v.schedule.total_steps) == (1e-5, 0.001, (0.1, 0.3, 0.6), 600_000)
     assert v.lr * v.schedule.init_scale == pytest.approx(1e-7) and v.lr * v.schedule.final_scale == pytest.approx(1e-6)
-    assert (cfg.run.batch_size, cfg.optim.grad_accum, cfg.optim.ema_decay) == (256, 4, None)
+    # "batch size 256 and 4 gradient accumulation steps to achieve a batch size of 1024": 1024 samples
+    # per optimiser step, 256 per process; the accumulation follows from the world size.
+    assert (cfg.run.batch_size, cfg.run.global_batch_size, cfg.optim.ema_decay) == (256, 1024, None)
+    assert cfg.optim.grad_accum == 1  # derived at the start of a run (resolve_batch)
+    assert cfg.run.max_steps == 600_000  # the schedule's length; the paper stopped at ~360k
     assert cfg.model.flow_layers == 18 and cfg.model.flow_dim == 1024
+
+
+@pytest.mark.parametrize(("world", "accum"), [(1, 4), (2, 2), (4, 1)])
+def test_flower_preset_is_1024_samples_per_step_on_any_world_size(world: int, accum: int) -> None:
+    cfg = resolve_batch(train_preset("flower"), world)
+    assert cfg.optim.grad_accum == accum and cfg.run.batch_size == 256
+    assert effective_batch(cfg, world) == 256 * accum * world == 1024
+
+
+def test_global_batch_that_does_not_divide_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match=r"run.global_batch_size=1024 .* 256 × 8 processes = 2048"):
+        resolve_batch(train_preset("flower"), 8)
+    cfg = apply_overrides(train_preset("flower"), ["run.batch_size=128"])
+    assert resolve_batch(cfg, 8).optim.grad_accum == 1
+    with pytest.raises(ConfigError, match=r"run\.global_batch_size=1000"):
+        resolve_batch(apply_overrides(train_preset("flower"), ["run.global_batch_size=1000"]), 1)
+    with pytest.raises(ConfigError, match=r"run\.global_batch_size must be >= 1"):
+        apply_overrides(train_preset("flower"), ["run.global_batch_size=0"])
+
+
+def test_global_batch_and_an_explicit_grad_accum_conflict() -> None:
+    cfg = apply_overrides(train_preset("flower"), ["optim.grad_accum=2"])
+    with pytest.raises(ConfigError, match=r"optim\.grad_accum=2 conflicts with run\.global_batch_size=1024"):
+        resolve_batch(cfg, 4)
+    assert resolve_batch(cfg, 2).optim.grad_accum == 2  # the same number: no conflict
+    plain = apply_overrides(cfg, ["run.global_batch_size=none"])
+    assert resolve_batch(plain, 4) is plain  # None: today's behaviour, grad_accum as given
+    assert effective_batch(plain, 4) == 256 * 2 * 4
+    debug = train_preset("debug")
+    assert debug.run.global_batch_size is None and resolve_batch(debug, 3) is debug
 
 
 def test_debug_preset_is_small_and_follows_max_steps() -> None:

@@ -13,8 +13,9 @@ from typing import Any
 
 VLM_ARCHS = ("florence2-large", "florence2-base", "florence2-tiny")
 PIXEL_NORMS = ("clip", "florence")
-PROJECTION_ORDERS = ("norm_linear", "linear_norm")
-TIME_SAMPLINGS = ("logit_normal", "stratified")
+PROJECTION_ORDERS = ("linear_norm", "norm_linear")
+BLOCK_NORMS = ("per_space", "shared")
+TIME_SAMPLINGS = ("uniform", "logit_normal", "stratified")
 GLOBAL_ADALN_SIGNALS = (6, 9)
 
 
@@ -42,11 +43,13 @@ class ModelConfig:
     prompt_tokens: int = 50
     """Prompt token budget (BOS/EOS included); longer prompts are truncated, shorter padded and masked."""
     context_dropout: float = 0.0
-    """Dropout on the VLM context tokens (the released code uses 0.2; the paper does not mention it)."""
+    """Dropout on the VLM context tokens. The 0.0 default is our choice: the paper gives no value;
+    the released code uses 0.2."""
 
     # --- Projection of the VLM context into the Flow Transformer width ---
-    projection_order: str = "norm_linear"
-    """'norm_linear' = RMSNorm then bias-free Linear (released code); 'linear_norm' = the paper's order."""
+    projection_order: str = "linear_norm"
+    """'linear_norm' = bias-free Linear then RMSNorm (the paper: "a linear layer followed by RMSNorm");
+    'norm_linear' = RMSNorm then bias-free Linear (the released code)."""
 
     # --- Flow Transformer ---
     flow_dim: int = 1024
@@ -63,7 +66,16 @@ class ModelConfig:
     """Width (in units of flow_dim) of each action space's global AdaLN controller: 9 reproduces the
     paper's 28.3M count (the released controller emits 9, blocks consume the first 6); 6 drops the dead rows."""
     rope_theta: float = 1000.0
-    """1D RoPE base on the action tokens (paper: 1000 for pretraining, 32 for fine-tuning)."""
+    """1D RoPE base on the action tokens. The paper gives no theta; 1000 is the released pretraining
+    code's value (its fine-tuning code uses 32)."""
+    block_norms: str = "per_space"
+    """Each block's two AdaLN-modulated pre-norms (before self-attention and before the SwiGLU):
+    'per_space' = one RMSNorm weight per action space, picked by each sample's space (the paper's
+    "individual dual-RMSNorm parameters for each action type"); 'shared' = one weight for all spaces
+    (the released code). The cross-attention pre-norm is shared either way."""
+    swiglu_inner_norm: bool = True
+    """True: SwiGLU(h) = W2·(RMSNorm(W1 h) ⊙ SiLU(RMSNorm(V1 h))), the paper's equation; False: W2·(W1 h
+    ⊙ SiLU(V1 h)) without the inner norms (the released code)."""
     attn_dropout: float = 0.1
     """Dropout on attention probabilities."""
     resid_dropout: float = 0.1
@@ -78,8 +90,9 @@ class ModelConfig:
     """Default action chunk length H for sampling when the batch carries no actions."""
 
     # --- Rectified flow ---
-    time_sampling: str = "logit_normal"
-    """Training t distribution: 'logit_normal' t = sigmoid(N(0,1)) (paper text) or 'stratified' uniform."""
+    time_sampling: str = "uniform"
+    """Training t distribution: 'uniform' t ~ U(0, 1) i.i.d. (the paper's hyperparameter table),
+    'logit_normal' t = sigmoid(N(0,1)) (the paper's text) or 'stratified' uniform (the released code)."""
     mask_invalid_steps: bool = False
     """If True the loss also ignores chunk steps past the episode end (actions_valid False)."""
     sampling_steps: int = 4
@@ -89,6 +102,7 @@ class ModelConfig:
         _choice("vlm_arch", self.vlm_arch, VLM_ARCHS)
         _choice("pixel_norm", self.pixel_norm, PIXEL_NORMS)
         _choice("projection_order", self.projection_order, PROJECTION_ORDERS)
+        _choice("block_norms", self.block_norms, BLOCK_NORMS)
         _choice("time_sampling", self.time_sampling, TIME_SAMPLINGS)
         _choice("global_adaln_signals", self.global_adaln_signals, GLOBAL_ADALN_SIGNALS)
         if not self.image_views or len(set(self.image_views)) != len(self.image_views):

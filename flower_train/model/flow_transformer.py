@@ -5,12 +5,16 @@ Hd head dim (D / K), F sinusoid features, M SwiGLU hidden width.
 
 One block (pre-norm RMSNorm everywhere, no biases in attention or MLP):
 
-    mod_B6D = adapter(c_BD) + global_B6D          six signals: shift/scale/gate ×(self-attn, MLP)
-    x += gate_sa · SelfAttn(modulate(norm1(x)))   causal, QK-RMSNorm, 1D RoPE (split-half)
-    x += CrossAttn(norm2(x), ctx, ctx_mask)       QK-RMSNorm, no RoPE, boolean key-padding mask
-    x += gate_mlp · SwiGLU(modulate(norm3(x)))
+    mod_B6D = adapter(c_BD) + global_B6D               six signals: shift/scale/gate ×(self-attn, MLP)
+    x += gate_sa · SelfAttn(modulate(norm1_s(x)))      causal, QK-RMSNorm, 1D RoPE (split-half)
+    x += CrossAttn(norm2(x), ctx, ctx_mask)            QK-RMSNorm, no RoPE, boolean key-padding mask
+    x += gate_mlp · SwiGLU(modulate(norm3_s(x)))
+    SwiGLU(h) = W2 · (RMSNorm(W1 h) ⊙ SiLU(RMSNorm(V1 h)))
 
-modulate(x) = x·(1 + scale) + shift. All attention goes through
+modulate(x) = x·(1 + scale) + shift. norm1_s and norm3_s (the "dual" RMSNorm of the two modulated
+branches) carry one weight per action space s, gathered per sample, so a sample's output never
+depends on the other samples' spaces (`block_norms="shared"`: one weight, the released code).
+`swiglu_inner_norm=False` drops the SwiGLU's two inner RMSNorms (the released code). All attention goes through
 `torch.nn.functional.scaled_dot_product_attention` with boolean masks (True = attend): the
 released code passed the cross-attention padding mask as a float, which adds 1/0 to the logits
 instead of masking.
@@ -122,17 +126,48 @@ class CrossAttention(nn.Module):
 
 
 class SwiGLU(nn.Module):
-    """silu(W1 x) ⊙ (W2 x) -> dropout -> W3, no biases."""
+    """W2 · dropout(RMSNorm(W1 x) ⊙ SiLU(RMSNorm(V1 x))), no biases (the paper's equation).
 
-    def __init__(self, dim: int, hidden: int, dropout: float) -> None:
+    `inner_norm=False` gives the released code's W2 · dropout(W1 x ⊙ SiLU(V1 x)). W1 is `w_up`,
+    V1 (the SiLU branch) `w_gate`, W2 `w_down`.
+    """
+
+    def __init__(self, dim: int, hidden: int, dropout: float, *, inner_norm: bool = True) -> None:
         super().__init__()
         self.w_gate = nn.Linear(dim, hidden, bias=False)
         self.w_up = nn.Linear(dim, hidden, bias=False)
         self.w_down = nn.Linear(hidden, dim, bias=False)
         self.dropout = nn.Dropout(dropout)
+        self.norm_up: nn.Module = nn.RMSNorm(hidden, eps=1e-6) if inner_norm else nn.Identity()
+        self.norm_gate: nn.Module = nn.RMSNorm(hidden, eps=1e-6) if inner_norm else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.w_down(self.dropout(F.silu(self.w_gate(x)) * self.w_up(x)))
+        hidden = self.norm_up(self.w_up(x)) * F.silu(self.norm_gate(self.w_gate(x)))
+        return self.w_down(self.dropout(hidden))
+
+
+class SpaceRMSNorm(nn.Module):
+    """RMSNorm whose weight is picked per sample by its action space: weight [n_spaces, D].
+
+    y[b] = x[b] / sqrt(mean(x[b]²) + eps) · weight[space[b]]. Each sample reads only its own row, so
+    the output is independent of the batch's other samples; rows of absent spaces get zero gradient.
+    """
+
+    def __init__(self, dim: int, n_spaces: int, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(n_spaces, dim))
+
+    def forward(self, x_BHD: torch.Tensor, space_B: torch.Tensor) -> torch.Tensor:
+        normed = F.rms_norm(x_BHD, x_BHD.shape[-1:], eps=self.eps)
+        return normed * self.weight[space_B][:, None, :].to(normed.dtype)
+
+
+class _SharedNorm(nn.RMSNorm):
+    """nn.RMSNorm with SpaceRMSNorm's call signature (the space index is ignored)."""
+
+    def forward(self, x: torch.Tensor, space_B: torch.Tensor | None = None) -> torch.Tensor:
+        return super().forward(x)
 
 
 class LowRankAdaLN(nn.Module):
@@ -160,14 +195,17 @@ class FlowBlock(nn.Module):
         attn_dropout: float,
         resid_dropout: float,
         mlp_dropout: float,
+        n_spaces: int = 1,
+        per_space_norms: bool = True,
+        swiglu_inner_norm: bool = True,
     ) -> None:
         super().__init__()
-        self.norm1 = nn.RMSNorm(dim, eps=1e-6)
+        self.norm1: nn.Module = SpaceRMSNorm(dim, n_spaces) if per_space_norms else _SharedNorm(dim, eps=1e-6)
         self.norm2 = nn.RMSNorm(dim, eps=1e-6)
-        self.norm3 = nn.RMSNorm(dim, eps=1e-6)
+        self.norm3: nn.Module = SpaceRMSNorm(dim, n_spaces) if per_space_norms else _SharedNorm(dim, eps=1e-6)
         self.self_attn = SelfAttention(dim, heads, attn_dropout, resid_dropout)
         self.cross_attn = CrossAttention(dim, heads, attn_dropout, resid_dropout)
-        self.mlp = SwiGLU(dim, mlp_hidden, mlp_dropout)
+        self.mlp = SwiGLU(dim, mlp_hidden, mlp_dropout, inner_norm=swiglu_inner_norm)
         self.adaln = LowRankAdaLN(dim, adaln_rank)
 
     def forward(
@@ -178,12 +216,13 @@ class FlowBlock(nn.Module):
         ctx_BSD: torch.Tensor,
         ctx_mask_BS: torch.Tensor,
         rope: tuple[torch.Tensor, torch.Tensor],
+        space_B: torch.Tensor,
     ) -> torch.Tensor:
         mod_B6D = self.adaln(c_BD) + global_B6D
         shift1, scale1, gate1, shift2, scale2, gate2 = mod_B6D.chunk(6, dim=-1)
-        x_BHD = x_BHD + gate1[:, None] * self.self_attn(modulate(self.norm1(x_BHD), shift1, scale1), rope)
+        x_BHD = x_BHD + gate1[:, None] * self.self_attn(modulate(self.norm1(x_BHD, space_B), shift1, scale1), rope)
         x_BHD = x_BHD + self.cross_attn(self.norm2(x_BHD), ctx_BSD, ctx_mask_BS)
-        x_BHD = x_BHD + gate2[:, None] * self.mlp(modulate(self.norm3(x_BHD), shift2, scale2))
+        x_BHD = x_BHD + gate2[:, None] * self.mlp(modulate(self.norm3(x_BHD, space_B), shift2, scale2))
         return x_BHD
 
 
@@ -202,6 +241,9 @@ class FlowTransformer(nn.Module):
         attn_dropout: float,
         resid_dropout: float,
         mlp_dropout: float,
+        n_spaces: int = 1,
+        per_space_norms: bool = True,
+        swiglu_inner_norm: bool = True,
     ) -> None:
         super().__init__()
         self.dim, self.heads, self.rope_theta = dim, heads, rope_theta
@@ -214,6 +256,9 @@ class FlowTransformer(nn.Module):
                 attn_dropout=attn_dropout,
                 resid_dropout=resid_dropout,
                 mlp_dropout=mlp_dropout,
+                n_spaces=n_spaces,
+                per_space_norms=per_space_norms,
+                swiglu_inner_norm=swiglu_inner_norm,
             )
             for _ in range(layers)
         )
@@ -225,8 +270,9 @@ class FlowTransformer(nn.Module):
         global_B6D: torch.Tensor,
         ctx_BSD: torch.Tensor,
         ctx_mask_BS: torch.Tensor,
+        space_B: torch.Tensor,
     ) -> torch.Tensor:
         rope = rope_tables(x_BHD.shape[1], self.dim // self.heads, self.rope_theta, x_BHD.device)
         for block in self.blocks:
-            x_BHD = block(x_BHD, c_BD, global_B6D, ctx_BSD, ctx_mask_BS, rope)
+            x_BHD = block(x_BHD, c_BD, global_B6D, ctx_BSD, ctx_mask_BS, rope, space_B)
         return x_BHD

@@ -25,9 +25,10 @@ Trainer API:
     policy.save_pretrained(dir); FlowerPolicy.from_pretrained(dir)
     policy.unnormalize(actions_BHA, batch["dataset"])
 
-Stages: VLM context ctx_BSE -> projection (RMSNorm→Linear or Linear→RMSNorm) ctx_BSD; condition
-c_BD = LN(time emb) + LN(frequency emb) [+ LN(proprio emb)] with parameter-free LayerNorms;
-action tokens x_BHD from the space's encoder; N FlowBlocks; the space's decoder -> v_BHA.
+Stages: VLM context ctx_BSE -> projection (Linear→RMSNorm, the paper's; or RMSNorm→Linear) ctx_BSD;
+condition c_BD = LN(time emb) + LN(frequency emb) [+ LN(proprio emb)] with parameter-free
+LayerNorms; action tokens x_BHD from the space's encoder; N FlowBlocks (their modulated pre-norms
+per action space); the space's decoder -> v_BHA.
 """
 
 from __future__ import annotations
@@ -46,7 +47,13 @@ from transformers import AutoTokenizer, Florence2Config, PreTrainedTokenizerBase
 from flower_data.normalize import unnormalize as unnormalize_array
 from flower_train.model.action_heads import ActionHeads, GlobalAdaLN, SpaceLike, coerce_action_spaces
 from flower_train.model.config import ModelConfig
-from flower_train.model.flow_transformer import FlowTransformer, LowRankAdaLN, SinusoidEmbedder, stateless_layer_norm
+from flower_train.model.flow_transformer import (
+    FlowTransformer,
+    LowRankAdaLN,
+    SinusoidEmbedder,
+    SpaceRMSNorm,
+    stateless_layer_norm,
+)
 from flower_train.model.rectified_flow import euler_sample, flow_loss, interpolate, loss_mask, sample_time
 from flower_train.model.vlm import FlorenceVLM, florence2_config, image_list, load_tokenizer, tokenize_prompts
 
@@ -58,7 +65,8 @@ TOKENIZER_DIR = "tokenizer"
 
 
 class ContextProjection(nn.Module):
-    """VLM width E -> flow width D: RMSNorm then bias-free Linear, or the paper's reverse order."""
+    """VLM width E -> flow width D: bias-free Linear then RMSNorm (the paper's 'linear_norm'), or
+    RMSNorm then Linear ('norm_linear', the released code)."""
 
     def __init__(self, width: int, dim: int, order: str) -> None:
         super().__init__()
@@ -136,6 +144,9 @@ class FlowerPolicy(nn.Module):
             attn_dropout=config.attn_dropout,
             resid_dropout=config.resid_dropout,
             mlp_dropout=config.mlp_dropout,
+            n_spaces=len(self.action_spaces),
+            per_space_norms=config.block_norms == "per_space",
+            swiglu_inner_norm=config.swiglu_inner_norm,
         )
 
     # ----------------------------------------------------------------------------- stages
@@ -189,7 +200,7 @@ class FlowerPolicy(nn.Module):
         c_BD = self.condition(batch, t_B)
         x_BHD = self.heads.encode(z_BHA, space_B, self.dtype)
         global_B6D = self.heads.global_modulation(c_BD, space_B)
-        x_BHD = self.flow(x_BHD, c_BD, global_B6D, ctx_BSD, ctx_mask_BS)
+        x_BHD = self.flow(x_BHD, c_BD, global_B6D, ctx_BSD, ctx_mask_BS, space_B)
         return self.heads.decode(x_BHD, space_B, z_BHA.shape[2])
 
     def velocity(self, batch: Mapping[str, Any], z_BHA: torch.Tensor, t_B: torch.Tensor) -> torch.Tensor:
@@ -298,10 +309,11 @@ class FlowerPolicy(nn.Module):
         return [p for _, p in self.named_flow_parameters()]
 
     def no_weight_decay_names(self) -> set[str]:
-        """Biases, norm weights, AdaLN (global controllers and block adapters) and embedding tables."""
+        """Biases, norm weights (per-space ones too), AdaLN (global controllers and block adapters) and
+        embedding tables."""
         names = {n for n, p in self.named_parameters() if p.ndim < 2}
         for mod_name, mod in self.named_modules():
-            if isinstance(mod, GlobalAdaLN | LowRankAdaLN | nn.Embedding):
+            if isinstance(mod, GlobalAdaLN | LowRankAdaLN | SpaceRMSNorm | nn.Embedding):
                 names |= {f"{mod_name}.{n}" for n, _ in mod.named_parameters()}
         return names
 
@@ -338,7 +350,8 @@ class FlowerPolicy(nn.Module):
                 f"{src / CONFIG_FILE}: expected format {CHECKPOINT_FORMAT!r} v{CHECKPOINT_VERSION}, "
                 f"got {meta.get('format')!r} v{meta.get('format_version')}"
             )
-        config = ModelConfig.from_dict(meta["model"])
+        # Checkpoints written before these fields existed were built with the released forms.
+        config = ModelConfig.from_dict({"block_norms": "shared", "swiglu_inner_norm": False, **meta["model"]})
         vlm = FlorenceVLM(Florence2Config.from_dict(meta["florence2"]), pixel_norm=config.pixel_norm)
         policy = cls(
             config,

@@ -25,16 +25,19 @@ def sample_time(
 ) -> torch.Tensor:
     """Flow times t [B] in (0, 1).
 
-    'logit_normal': t = sigmoid(N(0, 1)). 'stratified': one uniform offset u, t_i = (u + i/B) mod 1,
-    so each batch covers [0, 1) evenly (the released code's 'uniform').
+    'uniform': t ~ U(0, 1) i.i.d. (the paper's hyperparameter table). 'logit_normal': t = sigmoid(N(0, 1))
+    (the paper's text). 'stratified': one uniform offset u, t_i = (u + i/B) mod 1, so each batch covers
+    [0, 1) evenly (the released code's 'uniform'; same marginal as 'uniform').
     """
-    if kind == "logit_normal":
+    if kind == "uniform":
+        t_B = torch.rand(batch, generator=generator, device=device)
+    elif kind == "logit_normal":
         t_B = torch.sigmoid(torch.randn(batch, generator=generator, device=device))
     elif kind == "stratified":
         u = torch.rand(1, generator=generator, device=device)
         t_B = torch.remainder(u + torch.arange(batch, device=device) / batch, 1.0)
     else:
-        raise ValueError(f"time sampling must be 'logit_normal' or 'stratified', got {kind!r}")
+        raise ValueError(f"time sampling must be 'uniform', 'logit_normal' or 'stratified', got {kind!r}")
     return t_B.clamp(TIME_EPS, 1.0 - TIME_EPS)
 
 
