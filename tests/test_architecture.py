@@ -24,17 +24,11 @@ def _module(path: Path) -> str:
 
 
 def _imports(path: Path, known: set[str]) -> set[str]:
-    """Project modules ``path`` imports, at any depth of its code (lazy imports included; imports
-    under ``if TYPE_CHECKING:`` left out, they never run)."""
+    """Project modules ``path`` imports, at any depth of its code: lazy imports and those under
+    ``if TYPE_CHECKING:`` too (two modules that need each other's types are one design, split)."""
     tree = ast.parse(path.read_text(), str(path))
-    skip: set[int] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            skip.update(id(n) for child in node.body for n in ast.walk(child))
     found: set[str] = set()
     for node in ast.walk(tree):
-        if id(node) in skip:
-            continue
         names: list[str] = []
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]

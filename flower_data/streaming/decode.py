@@ -12,16 +12,13 @@ from __future__ import annotations
 import io
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from PIL import Image
 
 from flower_data.shards import ShardFormatError, ShardSample, decode_sample
 from flower_data.skip_reasons import SkipReason
-
-if TYPE_CHECKING:
-    from flower_data.streaming.batch import Layout
 
 
 class SampleError(Exception):
@@ -128,10 +125,11 @@ class BoundTable:
     """float32 [datasets, Pmax]."""
 
 
-def bound_table(bounds: list[ValueBounds], layout: Layout) -> BoundTable:
+def bound_table(bounds: list[ValueBounds], max_action_dim: int, max_proprio_dim: int) -> BoundTable:
+    """The table for a batch whose action and proprio widths are ``max_action_dim`` / ``max_proprio_dim``."""
     pad = 1.0 + VALUE_TOLERANCE
-    acts = np.full((len(bounds), layout.max_action_dim), pad, dtype=np.float32)
-    prop = np.full((len(bounds), layout.max_proprio_dim), pad, dtype=np.float32)
+    acts = np.full((len(bounds), max_action_dim), pad, dtype=np.float32)
+    prop = np.full((len(bounds), max_proprio_dim), pad, dtype=np.float32)
     for i, b in enumerate(bounds):
         acts[i, : b.actions.size] = b.actions
         if b.proprio is not None:

@@ -178,7 +178,7 @@ class SoupStream(torch.utils.data.IterableDataset):
             )
             cursors.append(_Cursor(part, _refs(soup, ds.name), reader, self.positions[logical][d]))
         bounds = [_bounds(ds) for ds in soup.datasets]
-        table = bound_table(bounds, layout) if cfg.verify else None
+        table = bound_table(bounds, layout.max_action_dim, layout.max_proprio_dim) if cfg.verify else None
         weights = [ds.weight for ds in soup.datasets]
         space_index = [soup.action_space_index(ds.action_space) for ds in soup.datasets]
         faults = dict(self.faults[logical])
