@@ -108,6 +108,23 @@ def check_world_size(num_processes: int, env: Mapping[str, str] | None = None) -
         )
 
 
+def _build_model(cfg: Any, soup: Any) -> Any:
+    """The policy over the soup's action spaces, with its statistics and dataset records (predict_action)."""
+    from flower_train.model.flower import FlowerPolicy
+
+    return FlowerPolicy(
+        cfg.model,
+        [s.to_dict() for s in soup.action_spaces],
+        {d.name: d.statistics.to_dict() for d in soup.datasets},
+        dataset_names=[d.name for d in soup.datasets],
+        datasets={
+            d.name: {"robot_type": d.robot_type, "action_space": d.action_space, "control_hz": d.control_hz}
+            for d in soup.datasets
+        },
+        image_size=soup.image_size,
+    )
+
+
 # --- resuming ----------------------------------------------------------------------------------
 
 
@@ -172,7 +189,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
     from flower_data.soup import load_soup
     from flower_data.streaming import make_loader
-    from flower_train.model.flower import FlowerPolicy
+    from flower_train.model.hub import HubUnavailableError
     from flower_train.trainer import Trainer
 
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -209,12 +226,10 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
     space_names = [s.name for s in soup.action_spaces]
     set_seed(run.seed)  # identical initial weights on every rank
-    model = FlowerPolicy(
-        cfg.model,
-        [s.to_dict() for s in soup.action_spaces],
-        {d.name: d.statistics.to_dict() for d in soup.datasets},
-        dataset_names=[d.name for d in soup.datasets],
-    )
+    try:
+        model = _build_model(cfg, soup)
+    except HubUnavailableError as e:  # vlm_weights / tokenizer a hub id out of reach: the user's to fix
+        raise ConfigError(str(e)) from None
     trainer = Trainer(cfg, model, acc)
 
     loader_kwargs: dict[str, Any] = {"batch_size": run.batch_size, "rank": rank, "world_size": world}

@@ -24,6 +24,7 @@ Trainer API:
     policy.no_weight_decay_names()                                  # exempt from the flow side's weight decay
     policy.save_pretrained(dir); FlowerPolicy.from_pretrained(dir)
     policy.unnormalize(actions_BHA, batch["dataset"])
+    chunk_HD = policy.predict_action(frames, instruction, dataset=name, seed=0)  # raw units (model/predict.py)
 
 Stages: VLM context ctx_BSE -> projection (Linear→RMSNorm, the paper's; or RMSNorm→Linear) ctx_BSD;
 condition c_BD = LN(time emb) + LN(frequency emb) [+ LN(proprio emb)] with parameter-free
@@ -39,6 +40,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
@@ -53,6 +55,13 @@ from flower_train.model.flow_transformer import (
     SinusoidEmbedder,
     SpaceRMSNorm,
     stateless_layer_norm,
+)
+from flower_train.model.hub import resolve_pretrained, snapshot_dir
+from flower_train.model.predict import (
+    Request,
+    coerce_dataset_records,
+    coerce_image_size,
+    predict_actions,
 )
 from flower_train.model.rectified_flow import euler_sample, flow_loss, interpolate, loss_mask, sample_time
 from flower_train.model.vlm import FlorenceVLM, florence2_config, image_list, load_tokenizer, tokenize_prompts
@@ -83,7 +92,8 @@ class ContextProjection(nn.Module):
 def build_vlm(config: ModelConfig) -> FlorenceVLM:
     """Real weights through `from_pretrained` when config.vlm_weights is set, else random from vlm_arch."""
     if config.vlm_weights is not None:
-        return FlorenceVLM.from_pretrained(config.vlm_weights, pixel_norm=config.pixel_norm)
+        weights = resolve_pretrained(config.vlm_weights, setting="model.vlm_weights")  # fails fast offline
+        return FlorenceVLM.from_pretrained(weights, pixel_norm=config.pixel_norm)
     return FlorenceVLM(florence2_config(config.vlm_arch), pixel_norm=config.pixel_norm)
 
 
@@ -110,6 +120,8 @@ class FlowerPolicy(nn.Module):
         dataset_names: Sequence[str] | None = None,
         tokenizer: PreTrainedTokenizerBase | None = None,
         vlm: FlorenceVLM | None = None,
+        datasets: Mapping[str, Mapping[str, Any]] | None = None,
+        image_size: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
         self.config = config
@@ -119,7 +131,15 @@ class FlowerPolicy(nn.Module):
         missing = [d for d in self.statistics if d not in self.dataset_names]
         if missing:
             raise ValueError(f"statistics name datasets {missing} that dataset_names lacks")
-        self.tokenizer = tokenizer if tokenizer is not None else load_tokenizer(config.tokenizer or config.vlm_weights)
+        self.datasets = coerce_dataset_records(datasets, self.dataset_names, [s.name for s in self.action_spaces])
+        """The soup record `predict_action` reads: {dataset: {robot_type, action_space, control_hz}}."""
+        self.image_size = coerce_image_size(image_size)
+        """The soup's (h, w), or None when the model was built without it."""
+        if tokenizer is None:
+            name = config.tokenizer or config.vlm_weights
+            setting = "model.tokenizer" if config.tokenizer else "model.vlm_weights"
+            tokenizer = load_tokenizer(resolve_pretrained(name, setting=setting) if name else None)
+        self.tokenizer = tokenizer
         self.vlm = vlm if vlm is not None else build_vlm(config)
         vocab = self.vlm.text_config.vocab_size
         if len(self.tokenizer) > vocab:
@@ -289,6 +309,44 @@ class FlowerPolicy(nn.Module):
             out[b, :, :d] = unnormalize_array(out[b, :, :d], act["q01"], act["q99"], act.get("mask", [True] * d))
         return torch.from_numpy(out).to(actions_BHA.device)
 
+    # ----------------------------------------------------------------------------- inference
+    def predict_action(
+        self,
+        images: Any,
+        instruction: str,
+        *,
+        dataset: str | None = None,
+        action_space: str | None = None,
+        robot_type: str | None = None,
+        control_hz: float | None = None,
+        proprio: Any = None,
+        num_steps: int | None = None,
+        seed: int | None = None,
+        jpeg_quality: int | None = None,
+    ) -> np.ndarray:
+        """One action chunk, float32 numpy [H, D], in the dataset's raw units (flower_train/model/predict.py)."""
+        request = Request(
+            images=images,
+            instruction=instruction,
+            dataset=dataset,
+            action_space=action_space,
+            robot_type=robot_type,
+            control_hz=control_hz,
+            proprio=proprio,
+        )
+        return predict_actions(self, [request], num_steps=num_steps, seed=seed, jpeg_quality=jpeg_quality)[0]
+
+    def predict_actions(
+        self,
+        requests: Sequence[Request | Mapping[str, Any]],
+        *,
+        num_steps: int | None = None,
+        seed: int | None = None,
+        jpeg_quality: int | None = None,
+    ) -> list[np.ndarray]:
+        """The batched form: one chunk [H, D_i] per request, sampled as one batch (flower_train/model/predict.py)."""
+        return predict_actions(self, requests, num_steps=num_steps, seed=seed, jpeg_quality=jpeg_quality)
+
     # ----------------------------------------------------------------------------- parameters
     def named_vlm_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
         """Trainable VLM parameters (DaViT, projector, text encoder); the <Flow> token is frozen."""
@@ -333,6 +391,8 @@ class FlowerPolicy(nn.Module):
             "action_spaces": [s.to_dict() for s in self.action_spaces],
             "dataset_names": self.dataset_names,
             "statistics": self.statistics,
+            "datasets": self.datasets,
+            "image_size": list(self.image_size) if self.image_size is not None else None,
         }
         (out / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=False))
         self.tokenizer.save_pretrained(str(out / TOKENIZER_DIR))
@@ -342,8 +402,13 @@ class FlowerPolicy(nn.Module):
     def from_pretrained(
         cls, directory: str | Path, *, device: torch.device | str | None = None, dtype: torch.dtype | None = None
     ) -> FlowerPolicy:
-        """Rebuild from a `save_pretrained` directory; no Florence-2 download (its config travels along)."""
+        """Rebuild from a `save_pretrained` directory, or a hub id holding one (org/name: huggingface_hub's
+        snapshot, from its cache or downloaded; offline without it in the cache, `HubUnavailableError`
+        at once: flower_train/model/hub.py). A local directory is used as is. No Florence-2 download
+        (its config travels along)."""
         src = Path(directory)
+        if not src.is_dir():
+            src = Path(snapshot_dir(str(directory), setting="FlowerPolicy.from_pretrained"))
         meta = json.loads((src / CONFIG_FILE).read_text())
         if meta.get("format") != CHECKPOINT_FORMAT or meta.get("format_version") != CHECKPOINT_VERSION:
             raise ValueError(
@@ -360,6 +425,8 @@ class FlowerPolicy(nn.Module):
             dataset_names=meta["dataset_names"],
             tokenizer=AutoTokenizer.from_pretrained(str(src / TOKENIZER_DIR)),
             vlm=vlm,
+            datasets=meta.get("datasets"),  # absent from checkpoints written before the soup record
+            image_size=meta.get("image_size"),
         )
         policy.load_state_dict(load_file(str(src / WEIGHTS_FILE)), strict=True)
         return policy.to(device=device, dtype=dtype) if (device or dtype) else policy

@@ -1,0 +1,129 @@
+"""Resolving `ModelConfig.vlm_weights` / `ModelConfig.tokenizer` (a local directory or a hub id) before
+transformers touches the network, so a machine without network fails at once with a message that
+names the setting, instead of after transformers' retries with a huggingface_hub traceback.
+
+    resolve_pretrained("/data/Florence-2-large", setting="model.vlm_weights")   # the directory, as is
+    resolve_pretrained("florence-community/Florence-2-large", setting="model.vlm_weights")
+
+For a hub id, in order:
+
+1. huggingface_hub's cache only (``snapshot_download(local_files_only=True)``, no network): is
+   there a snapshot of it?
+2. Offline mode (``HF_HUB_OFFLINE`` or ``TRANSFORMERS_OFFLINE``, read from the environment at call
+   time, or huggingface_hub's own flag): the cached snapshot's directory, else
+   :class:`HubUnavailableError` straight away, without a network attempt.
+3. Online: one metadata request (``HfApi.model_info``, no retries). When it fails (no network,
+   unknown or gated repo): the cached snapshot's directory, else :class:`HubUnavailableError`.
+   When it succeeds the id itself, and ``from_pretrained`` fetches what the cache lacks as usual.
+
+The cache is the one huggingface_hub uses (``HF_HUB_CACHE``, else ``HF_HOME``/hub), read from the
+environment at call time.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from huggingface_hub import constants
+
+_TRUE = {"1", "on", "yes", "true"}
+
+
+class HubUnavailableError(ValueError):
+    """A hub id that cannot be resolved here; the message names the setting and the ways out."""
+
+
+def hub_offline() -> bool:
+    """Whether huggingface_hub is (or, from the environment now, would be) in offline mode."""
+    env = (os.environ.get("HF_HUB_OFFLINE") or os.environ.get("TRANSFORMERS_OFFLINE") or "").strip().lower()
+    return env in _TRUE or bool(constants.HF_HUB_OFFLINE)
+
+
+def hub_cache_dir() -> Path:
+    """huggingface_hub's cache folder as the environment names it now."""
+    if os.environ.get("HF_HUB_CACHE"):
+        return Path(os.environ["HF_HUB_CACHE"]).expanduser()
+    if os.environ.get("HF_HOME"):
+        return Path(os.environ["HF_HOME"]).expanduser() / "hub"
+    return Path(constants.HF_HUB_CACHE)
+
+
+def _looks_like_path(name: str) -> bool:
+    return name.startswith(("/", "./", "../", "~")) or name.count("/") > 1 or (os.sep != "/" and os.sep in name)
+
+
+def _label(name: str, setting: str) -> str:
+    """``model.vlm_weights='org/name'`` for a config setting, ``FlowerPolicy.from_pretrained('org/name')`` else."""
+    return f"{setting}={name!r}" if setting.startswith("model.") else f"{setting}({name!r})"
+
+
+def _advice(name: str, setting: str, why: str) -> str:
+    if not setting.startswith("model."):  # an API argument, not a config setting
+        return (
+            f"{_label(name, setting)}: {name!r} is a Hugging Face hub id and {why}; pass a local directory instead, or fill "
+            f"the hub cache on a machine with network (`hf download {name}`, then copy {hub_cache_dir()} here)"
+        )
+    if setting == "model.tokenizer":
+        fallback = "or drop it with `--set model.tokenizer=none` (model.vlm_weights's tokenizer, else the built-in one)"
+    else:
+        fallback = (
+            "or use random initialisation with `--set model.vlm_weights=none` (the built-in tiny tokenizer "
+            "then stands in unless model.tokenizer names one)"
+        )
+    return (
+        f"{setting}={name!r} is a Hugging Face hub id and {why}. Point it at a local copy with "
+        f"`--set {setting}=/path/to/dir` (a folder holding its config.json and weights or tokenizer files), "
+        f"fill the hub cache on a machine with network (`hf download {name}`, then copy {hub_cache_dir()} "
+        f"here), {fallback}"
+    )
+
+
+def resolve_pretrained(name: str, *, setting: str) -> str:
+    """A local directory for ``name`` (module docstring), or ``name`` itself when it is to be downloaded."""
+    path = Path(name).expanduser()
+    if path.is_dir():
+        return str(path)
+    if _looks_like_path(name) or path.exists():
+        raise HubUnavailableError(f"{_label(name, setting)}: no such directory (nor a hub id of the form org/name)")
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import HFValidationError
+
+    cache = hub_cache_dir()
+    cached: str | None = None
+    try:
+        cached = str(snapshot_download(name, cache_dir=cache, local_files_only=True))
+    except HFValidationError as e:
+        raise HubUnavailableError(f"{_label(name, setting)}: neither a directory nor a valid hub id: {e}") from e
+    except Exception:  # LocalEntryNotFoundError and kin: not in the cache
+        pass
+    if hub_offline():
+        if cached is not None:
+            return cached
+        raise HubUnavailableError(
+            _advice(name, setting, f"huggingface_hub is offline (HF_HUB_OFFLINE) with no copy in {cache}")
+        )
+    from huggingface_hub import HfApi
+
+    try:
+        HfApi().model_info(name, timeout=10)
+    except Exception as e:  # no network, unknown or gated repo: all the user's to fix, none worth a retry
+        if cached is not None:
+            return cached  # the hub is out of reach but the cache has it: use that, as offline mode would
+        why = f"the hub cannot be reached for it ({type(e).__name__}: {e})"
+        raise HubUnavailableError(_advice(name, setting, why)) from e
+    return name  # online: from_pretrained fetches what the cache lacks
+
+
+def snapshot_dir(name: str, *, setting: str) -> str:
+    """A local directory holding all of ``name``: the directory itself, or the hub snapshot (cached,
+    else downloaded with ``snapshot_download``; offline or out of reach: :class:`HubUnavailableError`)."""
+    resolved = resolve_pretrained(name, setting=setting)
+    if Path(resolved).is_dir():
+        return resolved
+    from huggingface_hub import snapshot_download
+
+    try:
+        return str(snapshot_download(resolved, cache_dir=hub_cache_dir()))
+    except Exception as e:
+        raise HubUnavailableError(_advice(name, setting, f"its download failed ({type(e).__name__}: {e})")) from e
