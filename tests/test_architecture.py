@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import re
+import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -92,9 +93,17 @@ def test_no_source_file_is_too_long() -> None:
     assert not long, long
 
 
+#: Names of the project's private design notes, which live outside the repository. Spelt in parts
+#: so that this file does not itself name them.
+_NOTES = ("DES" + "IGN", "DATA" + "SETS", "FLO" + "WER", "STY" + "LE")
+_SHARED = "sha" + "red"  # the notes' folder beside the checkout
+
+
 def test_nothing_points_outside_the_repository() -> None:
-    pattern = re.compile(r"\b(DESIGN|DATASETS|FLOWER|STYLE)\.md\b|(?<![\w/])shared/")
-    files = [*_sources(), *(ROOT / "docs").rglob("*.md"), ROOT / "README.md", *(ROOT / "benchmarks").glob("*.py")]
+    notes = "|".join(_NOTES)
+    pattern = re.compile(rf"\b({notes})\.md\b|(?<![\w/]){_SHARED}/")
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    files = [ROOT / f for f in tracked.splitlines() if f.endswith((".py", ".md", ".yaml", ".sh", ".toml", "Makefile"))]
     hits = [
         f"{p.relative_to(ROOT)}:{i}"
         for p in files

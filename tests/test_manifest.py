@@ -179,7 +179,7 @@ def test_flower_soup_is_the_papers():
     assert {d.name: d.weight for d in m.datasets} == paper
     assert {d.name for d in m.datasets if d.action_space == "joint_pos"} == {"droid", "real_kitchen_lang"}
     assert {d.name: d.control_hz for d in m.datasets}["fractal20220817_data"] == 3
-    # 74% delta-EEF, 26% joint (FLOWER.md).
+    # 74% delta-EEF, 26% joint: the paper's soup composition.
     assert sum(d.share for d in m.datasets if d.action_space == "eef_delta") == pytest.approx(0.7387, abs=1e-3)
     demo = load_manifest(MANIFESTS[0].parent / "demo.yaml", env={})
     assert [(d.name, d.weight, d.standardize) for d in demo.datasets] == [
