@@ -86,14 +86,20 @@ def tars(folder: Path) -> set[str]:
 # ---------------------------------------------------------------- only what the build wrote
 
 
+def _users_backup(out: Path) -> Path:
+    """A user's own file in a dataset folder of ``out``, where the build writes shards."""
+    backup = out / "arm_a" / "backup.tar"
+    backup.parent.mkdir(parents=True)
+    backup.write_bytes(b"the user's backup")
+    return backup
+
+
 def test_a_foreign_file_where_the_build_writes_is_refused_and_survives(
     soup_src: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     # A folder that never held a build, with a user's file in a dataset folder: refused, untouched.
     out = soup_src / "soup"
-    backup = out / "arm_a" / "backup.tar"
-    backup.parent.mkdir(parents=True)
-    backup.write_bytes(b"the user's backup")
+    backup = _users_backup(out)
     rc, lines, err = main(soup_src, out, capsys=capsys)
     assert rc == 2 and "Traceback" not in err
     assert len(lines) == 1 and lines[0].startswith(
@@ -122,9 +128,7 @@ def test_allow_foreign_files_builds_beside_them_and_never_touches_them(
     soup_src: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = soup_src / "soup"
-    backup = out / "arm_a" / "backup.tar"
-    backup.parent.mkdir(parents=True)
-    backup.write_bytes(b"the user's backup")
+    backup = _users_backup(out)
     (out / "README").write_text("mine\n")
     os.utime(backup, (1_000_000_000, 1_000_000_000))
     rc, lines, err = main(soup_src, out, "--allow-foreign-files", capsys=capsys)
