@@ -7,6 +7,9 @@ stays in that module).
     pretrain_soup   session   pretrain_helpers.small_soup(): two datasets on two action spaces, 120 samples
     tiny_policy     session   the debug-preset FlowerPolicy over every built-in space, seed 0, with
                               model_factories.make_statistics(), in eval mode
+    s3_server       session   a real S3 server (SeaweedFS) on loopback with bucket ``flower``
+    s3_env          function  the AWS variables pointing clients at s3_server (set for the test,
+                              filesystem clients reset before and after)
 
 Session data is shared: a test reads it and copies what it changes (``copy.deepcopy(tiny_policy)``,
 ``damaged_cmu``). Each session fixture checks at teardown that nothing changed it, so a test that
@@ -24,6 +27,7 @@ from typing import TYPE_CHECKING, TypeVar
 import pytest
 
 from tests.helpers import factories, pretrain_helpers
+from tests.helpers.s3 import S3Server
 
 if TYPE_CHECKING:
     from flower_train.model import FlowerPolicy
@@ -78,6 +82,31 @@ def pretrain_soup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     runs of flower_train.pretrain (which only read it)."""
     root = tmp_path_factory.mktemp("pretrain_soup")
     yield from _unchanged(root, pretrain_helpers.small_soup(root))
+
+
+@pytest.fixture(scope="session")
+def s3_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[S3Server]:
+    """SeaweedFS's S3 gateway on free loopback ports with one enforced key pair and the bucket
+    ``flower``; stopped by its pid at the end of the session. Tests write under their own prefix."""
+    server = S3Server.start(tmp_path_factory.mktemp("s3"))
+    try:
+        server.make_bucket("flower")
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture()
+def s3_env(s3_server: S3Server, monkeypatch: pytest.MonkeyPatch) -> Iterator[S3Server]:
+    """``s3_server`` with its endpoint and keys in the AWS variables of this process (and so of the
+    Ray workers and subprocesses a test starts), as a user's environment would hold them."""
+    from flower_data import fs
+
+    for k, v in s3_server.env().items():
+        monkeypatch.setenv(k, v)
+    fs.reset_clients()
+    yield s3_server
+    fs.reset_clients()
 
 
 @pytest.fixture(scope="session")
