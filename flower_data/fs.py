@@ -87,7 +87,8 @@ def join(base: str | os.PathLike[str], *parts: str) -> str:
     tail = "/".join(q for p in parts for q in p.split("/") if q)
     if not tail:
         return b
-    return b.rstrip("/") + "/" + tail
+    b, sep, query = b.partition("?")  # a query (endpoint_override=...) stays at the end
+    return b.rstrip("/") + "/" + tail + sep + query
 
 
 def parent(location: str) -> str:
@@ -95,12 +96,13 @@ def parent(location: str) -> str:
     if not is_remote(location):
         return str(local_path(location).parent)
     scheme, rest = location.split("://", 1)
+    rest, sep, query = rest.partition("?")
     rest = rest.rstrip("/")
-    return f"{scheme}://{rest.rsplit('/', 1)[0]}" if "/" in rest else location
+    return f"{scheme}://{rest.rsplit('/', 1)[0]}{sep}{query}" if "/" in rest else location
 
 
 def basename(location: str) -> str:
-    return location.rstrip("/").rsplit("/", 1)[-1] if is_remote(location) else local_path(location).name
+    return location.split("?")[0].rstrip("/").rsplit("/", 1)[-1] if is_remote(location) else local_path(location).name
 
 
 def display(location: str | os.PathLike[str]) -> str:

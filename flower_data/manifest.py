@@ -15,7 +15,8 @@ Validation is in two layers:
 * ``check_sources`` opens each source (cheap: feature specs, no episodes) and checks that its
   path exists and that the mapped image views, proprio, language and action keys are present.
   A path whose variable is unset (``${OXE_ROOT}`` with no default) cannot be checked; the build
-  job refuses it, ``check`` reports it as unchecked.
+  job refuses it, ``check`` reports it as unchecked. A remote path (``s3://``, any location of
+  ``flower_data.fs``) is asked of the store: wrong credentials or a missing key fail here.
 
     python -m flower_data.manifest check manifests/flower_soup.yaml manifests/demo.yaml
 """
@@ -35,6 +36,7 @@ from typing import Any
 
 import yaml
 
+from flower_data import fs
 from flower_data.action_spaces import ActionSpaceRegistry, space_from_manifest
 from flower_data.standardize import TRANSFORMS, resolve_options
 from flower_data.strict_yaml import StrictLoader, YamlRefused, clip, show
@@ -229,6 +231,17 @@ def _name(value: Any, where: str, what: str) -> str:
     return value
 
 
+def _normalise(path: str) -> str:
+    """Remote: no doubled or trailing ``/`` (``--data-root s3://b/x/`` + ``/name``); ``file://``: its
+    path; a relative local path is relative to the working directory, as a user types it."""
+    if fs.is_remote(path):
+        scheme, rest = path.split("://", 1)
+        rest, sep, query = rest.partition("?")
+        return f"{scheme}://{'/'.join(q for q in rest.split('/') if q)}{sep}{query}"
+    path = str(fs.local_path(path)) if path.startswith("file://") else path
+    return path if os.path.isabs(path) else os.path.normpath(path)
+
+
 def _parse_source(raw: Any, where: str, env: Mapping[str, str]) -> SourceSpec:
     if not isinstance(raw, Mapping):
         raise ManifestError(f"{where}: field 'source' must be a mapping with keys {sorted(_SOURCE_KEYS)}")
@@ -244,9 +257,8 @@ def _parse_source(raw: Any, where: str, env: Mapping[str, str]) -> SourceSpec:
             f"{where}: field 'source.format': unknown source format {show(fmt)}; known {sorted(formats)}"
         )
     path, missing = interpolate(_string(raw.get("path"), where, "source.path"), env)
-    if not missing and not os.path.isabs(path):
-        # Relative paths are relative to the working directory, as a user types them.
-        path = os.path.normpath(path)
+    if not missing:
+        path = _normalise(path)
     split = _string(raw.get("split", "train"), where, "source.split")
     options = raw.get("options", {}) or {}
     if not isinstance(options, Mapping):
@@ -398,6 +410,9 @@ def load_manifest(
     )
 
 
+_STORE_HINT = " (credentials and endpoints come from the environment: AWS_*, GCS default credentials, HF_TOKEN)"
+
+
 def check_sources(manifest: Manifest, *, allow_unresolved: bool = False) -> list[str]:
     """Open every source and check its path and mapped keys. Returns notes for unchecked entries.
 
@@ -413,15 +428,20 @@ def check_sources(manifest: Manifest, *, allow_unresolved: bool = False) -> list
                 raise ManifestError(msg + "; set them or pass --data-root")
             notes.append(f"{d.name}: path not checked, {', '.join(d.source.unresolved)} not set")
             continue
-        if not os.path.exists(d.source.path):
-            raise ManifestError(f"{where}: field 'source.path': missing path {d.source.path!r}")
+        try:
+            present = fs.exists(d.source.path)
+        except fs.StorageError as e:  # credentials, endpoint, network: the store's own reason
+            raise ManifestError(f"{where}: field 'source.path': {e}{_STORE_HINT}") from None
+        if not present:
+            raise ManifestError(f"{where}: field 'source.path': missing path {fs.display(d.source.path)!r}")
         try:
             source = open_source(d.name, d.source.format, d.source.path, d.source.split, d.source.options)
             keys = source.step_keys()
         except ManifestError:
             raise
         except Exception as e:  # a reader's own error, given the manifest's context
-            raise ManifestError(f"{where}: field 'source': cannot open {d.source.path!r}: {clip(str(e))}") from None
+            shown, hint = fs.display(d.source.path), _STORE_HINT if isinstance(e, fs.StorageError) else ""
+            raise ManifestError(f"{where}: field 'source': cannot open {shown!r}: {clip(str(e))}{hint}") from None
         wanted = {f"images.{v}": k for v, k in d.images.items()}
         wanted["language"] = d.language
         if d.proprio:

@@ -38,6 +38,14 @@ Options: ``verify_images`` (bool, default True) decodes every frame cheaply to c
 ``checks.check_frames``).
 
 TensorFlow runs on CPU only: GPUs are hidden from it before its first op.
+
+On object storage (``path`` an ``s3://``, ``gs://``, ``hf://`` or ``http(s)://`` location of
+``flower_data.fs``) nothing goes through TensorFlow's filesystems: ``features.json`` and
+``dataset_info.json`` are read through the layer (TFDS builds its features and split info from a
+local copy of them) and the records are read by ``rlds_fast.records_through_layer``, with the
+framing checks of TensorFlow's reader; both parses work on the record bytes, so the result is the
+local one. A storage failure that is not about the data (credentials, network) is an
+``fs.StorageError``, never a Skip.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ import contextlib
 import json
 import os
 import re
+import tempfile
 from collections.abc import Collection, Iterator, Mapping
 from functools import partial
 from pathlib import Path
@@ -53,6 +62,7 @@ from typing import Any
 
 import numpy as np
 
+from flower_data import fs
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
 from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
@@ -65,7 +75,7 @@ from flower_data.sources.checks import (
     flatten,
     guarded,
 )
-from flower_data.sources.rlds_fast import FastParser, fast_parser
+from flower_data.sources.rlds_fast import FastParser, TFRecordError, fast_parser, records_through_layer
 
 OPTIONS: dict[str, type] = {"verify_images": bool}
 
@@ -107,9 +117,9 @@ def _walk(node: Mapping[str, Any], prefix: str, out: dict[str, StepSpec]) -> Non
         out[prefix.rstrip("/")] = spec
 
 
-def specs_from_features_json(path: Path) -> tuple[dict[str, StepSpec], dict[str, StepSpec]]:
-    """(step field specs, episode field specs) from a TFDS ``features.json``."""
-    root = json.loads(path.read_text())
+def specs_from_features_json(path: str | Path) -> tuple[dict[str, StepSpec], dict[str, StepSpec]]:
+    """(step field specs, episode field specs) from a TFDS ``features.json`` (any location)."""
+    root = json.loads(fs.read_text(str(path)))
     steps: dict[str, StepSpec] = {}
     episode: dict[str, StepSpec] = {}
     for k, v in root["featuresDict"]["features"].items():
@@ -184,7 +194,7 @@ def _random_reader(path: Path) -> Any:
     return tf_record_random_reader(str(path))
 
 
-def _records(tf: Any, path: Path, start: int) -> Iterator[bytes]:
+def _records(tf: Any, location: str, start: int) -> Iterator[bytes]:
     """The serialized records of one TFRecord file from record ``start`` on. Errors (a missing,
     damaged or cut file) surface at the first ``next`` that meets them, as with ``tf.data``.
 
@@ -192,7 +202,11 @@ def _records(tf: Any, path: Path, start: int) -> Iterator[bytes]:
     as its plain iterator, and far cheaper to open than a ``tf.data.TFRecordDataset`` per file,
     task and pass (benchmarks/RESULTS.md, "Build").
     Where a TensorFlow lacks that reader: its v1 record iterator, reading and dropping the records
-    before ``start``."""
+    before ``start``. A remote ``location``: ``rlds_fast.records_through_layer``."""
+    if fs.is_remote(location):
+        yield from records_through_layer(location, start)
+        return
+    path = Path(location)
     reader = _random_reader(path)
     if reader is None:
         it = tf.compat.v1.io.tf_record_iterator(str(path))
@@ -224,20 +238,20 @@ class RldsSource:
         self.path = str(path)
         self.split = split
         self.verify_images = bool(options.get("verify_images", True))
-        folder = Path(path)
-        missing = [n for n in ("features.json", "dataset_info.json") if not (folder / n).is_file()]
+        missing = [n for n in ("features.json", "dataset_info.json") if fs.stat(fs.join(self.path, n)) is None]
         if missing:
             raise ValueError(
-                f"dataset {dataset!r}: {path} is not a prepared TFDS dataset folder "
+                f"dataset {dataset!r}: {fs.display(self.path)} is not a prepared TFDS dataset folder "
                 f"(<root>/<name>/<version> with features.json and dataset_info.json); missing {missing}"
             )
-        self.step_specs, self.episode_specs = specs_from_features_json(folder / "features.json")
+        self.step_specs, self.episode_specs = specs_from_features_json(fs.join(self.path, "features.json"))
         self._builder: Any = None
+        self._metadata: tempfile.TemporaryDirectory[str] | None = None  # remote: TFDS's local copy
         self._readers: dict[tuple[bool, frozenset[str] | None], Any] = {}
         self._fast: dict[tuple[bool, frozenset[str] | None], FastParser | None] = {}
         self._fast_declined: dict[tuple[bool, frozenset[str] | None], str] = {}  # why not ("" = it is used)
         self._fast_off = False  # tests: True = every record through TFDS (set before the first read)
-        self._file_list: list[tuple[Path, int]] | None = None
+        self._file_list: list[tuple[str, int]] | None = None
 
     # -- cheap metadata ------------------------------------------------------------------------
 
@@ -250,26 +264,50 @@ class RldsSource:
             import_tf()
             import tensorflow_datasets as tfds
 
-            self._builder = tfds.builder_from_directory(self.path)
+            self._builder = tfds.builder_from_directory(self._metadata_dir() if fs.is_remote(self.path) else self.path)
         return self._builder
 
-    def _files(self) -> list[tuple[Path, int]]:
+    def _metadata_dir(self) -> str:
+        """A local folder ``<tmp>/<name>/<version>`` holding a copy of the remote folder's metadata
+        (``features.json``, ``dataset_info.json`` and any other small file that is not a record
+        shard, such as a ``ClassLabel``'s names) for TFDS: it reads them through TensorFlow's
+        filesystems, which do not know ``s3://``. Kept until the source is collected."""
+        self._metadata = tempfile.TemporaryDirectory(prefix="flower-tfds-")
+        name, version = fs.basename(fs.parent(self.path)), fs.basename(self.path)
+        local = os.path.join(self._metadata.name, name or "dataset", version)
+        os.makedirs(local)
+        try:
+            names = [n for n in fs.list_files(self.path) if ".tfrecord" not in n and ".array_record" not in n]
+        except fs.StorageError:  # a location that cannot be listed (http): the two required files
+            names = []
+        for n in sorted({*names, "features.json", "dataset_info.json"}):
+            st = fs.stat(fs.join(self.path, n))
+            if st is not None and st.size <= 16 << 20:
+                with open(os.path.join(local, n), "wb") as out:
+                    out.write(fs.read_bytes(fs.join(self.path, n)))
+        return local
+
+    def _files(self) -> list[tuple[str, int]]:
         if self._file_list is not None:
             return self._file_list
         splits = self.builder.info.splits
         if self.split not in splits:
             raise ValueError(
-                f"dataset {self.dataset!r}: no split {self.split!r} in {self.path}; splits: {sorted(splits)}"
+                f"dataset {self.dataset!r}: no split {self.split!r} in {fs.display(self.path)}; splits: {sorted(splits)}"
             )
         info = splits[self.split]
-        self._file_list = [(Path(p), int(n)) for p, n in zip(info.filepaths, info.shard_lengths, strict=True)]
+        if fs.is_remote(self.path):  # TFDS names the files in its local copy of the metadata
+            paths = [fs.join(self.path, Path(str(p)).name) for p in info.filepaths]
+        else:
+            paths = [str(Path(p)) for p in info.filepaths]
+        self._file_list = [(p, int(n)) for p, n in zip(paths, info.shard_lengths, strict=True)]
         return self._file_list
 
     def num_episodes(self) -> int:
         return sum(n for _, n in self._files())
 
     def plan(self, max_episodes: int) -> list[ReadSlice]:
-        counts = [(p.name, n) for p, n in self._files()]
+        counts = [(fs.basename(p), n) for p, n in self._files()]
         return [
             ReadSlice(
                 dataset=self.dataset, format=self.format, path=self.path, split=self.split, start=a, stop=b, file=name
@@ -365,7 +403,7 @@ class RldsSource:
 
     def _read_file(
         self,
-        path: Path,
+        location: str,
         n_records: int,
         offset: int,
         a: int,
@@ -376,16 +414,19 @@ class RldsSource:
     ) -> Iterator[RawEpisode | Skip]:
         """Records ``[a, b)`` of one file (local numbering); ``offset`` = global index of record 0."""
         tf = import_tf()
-        records = _records(tf, path, a)
+        name = fs.basename(location)
+        records = _records(tf, location, a)
         for local in range(a, b):
-            episode_id = f"{path.name} #{local}"
+            episode_id = f"{name} #{local}"
             try:
                 raw = next(records)
             except StopIteration:
-                problem = f"{path.name} ends after {local} of the {n_records} records its split info lists (truncated)"
-            except (tf.errors.OpError, OSError) as e:
+                problem = f"{name} ends after {local} of the {n_records} records its split info lists (truncated)"
+            except fs.StorageError:
+                raise  # credentials, network: not the data's fault, so not a Skip
+            except (tf.errors.OpError, OSError, TFRecordError) as e:
                 detail = e.message if isinstance(e, tf.errors.OpError) else str(e)
-                problem = f"record {local} of {path.name} is unreadable ({type(e).__name__}: {detail})"
+                problem = f"record {local} of {name} is unreadable ({type(e).__name__}: {detail})"
             else:
                 decode = partial(self._decode, raw, episode_id, offset + local, images, keys)
                 yield from guarded(errors, offset + local, decode)
@@ -399,7 +440,7 @@ class RldsSource:
                 yield Skip(
                     dataset=self.dataset,
                     index=offset + rest,
-                    episode_id=f"{path.name} #{rest}",
+                    episode_id=f"{name} #{rest}",
                     reason=SkipReason.CORRUPT_RECORD,
                     detail=detail,
                 )
@@ -423,8 +464,8 @@ class RldsSource:
                 f"dataset {self.dataset!r}: slice {part.label()} runs past the {total} episodes of the split"
             )
         offset = 0
-        for path, n in files:
+        for location, n in files:
             a, b = max(part.start, offset), min(part.stop, offset + n)
             if a < b:
-                yield from self._read_file(path, n, offset, a - offset, b - offset, images, errors, wanted)
+                yield from self._read_file(location, n, offset, a - offset, b - offset, images, errors, wanted)
             offset += n

@@ -26,15 +26,26 @@ that is not in canonical encoding (unknown fields, a feature map key twice, a ``
 lists: TensorFlow's parser and protobuf's disagree on those), a feature that is absent or holds
 another list kind, a value count that does not fit the shape, a step field with no values, or step
 fields of different lengths. So the fast path never accepts a record TFDS rejects, nor the reverse.
+
+Records on object storage (``records_through_layer``): TensorFlow's record readers read through
+TensorFlow's own filesystems (no ``s3://`` in TensorFlow 2.x, and their own credentials for
+``gs://``), so a remote TFRecord file is read here, through ``flower_data.fs``, with the framing
+and checks TensorFlow's reader applies: length (uint64 LE), masked CRC-32C of the length, payload,
+masked CRC-32C of the payload; a mismatch or a cut is a ``TFRecordError``, as a ``DataLossError``
+would be locally. Reads are ranged requests that grow (1 MiB, doubling to 16 MiB) while the
+reader goes on through the file, so a slice costs a few requests, not one per record.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
+
+from flower_data import fs
 
 #: dtype TFDS returns -> the ``tf.train.Feature`` list it is stored in.
 _LIST_OF: dict[np.dtype, str] = {
@@ -213,3 +224,79 @@ def fast_parser(reading: Any) -> tuple[FastParser | None, str]:
     except (AttributeError, TypeError) as e:  # a TFDS whose feature classes look otherwise: not mirrored
         return None, f"TFDS features not as expected ({type(e).__name__}: {e})"
     return FastParser(steps, episode), ""
+
+
+# -- TFRecord files through the filesystem layer ------------------------------------------------------
+
+#: First and largest request of ``records_through_layer`` (bytes); skipping records reads 64 KiB at a time.
+_FIRST_READ, _MAX_READ, _SKIP_READ = 1 << 20, 16 << 20, 64 << 10
+
+
+class TFRecordError(ValueError):
+    """A TFRecord file read through the layer is damaged, cut or absent (TensorFlow: DataLossError)."""
+
+
+def masked_crc32c(data: bytes | memoryview) -> int:
+    """TFRecord's checksum: CRC-32C, rotated right by 15 bits, plus 0xa282ead8 (mod 2**32)."""
+    import google_crc32c  # zarr's own dependency (numcodecs' CRC32C codec)
+
+    crc = int(google_crc32c.value(bytes(data)))
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+class _Ranges:
+    """Byte ranges of one open file, each request reading ahead (a growing window while sequential)."""
+
+    def __init__(self, f: IO[bytes], size: int) -> None:
+        self.f, self.size = f, size
+        self.buf, self.start, self.ahead = b"", 0, _FIRST_READ
+
+    def read(self, offset: int, n: int, *, ahead: int | None = None) -> bytes:
+        """Up to ``n`` bytes at ``offset`` (fewer at the end of the file)."""
+        end = offset + n
+        if not (self.start <= offset and end <= self.start + len(self.buf)):
+            want = max(n, self.ahead if ahead is None else ahead)
+            if ahead is None:
+                self.ahead = min(self.ahead * 2, _MAX_READ)
+            self.f.seek(offset)
+            self.buf, self.start = self.f.read(max(0, min(want, self.size - offset))), offset
+        return self.buf[offset - self.start : end - self.start]
+
+
+def records_through_layer(location: str, start: int) -> Iterator[bytes]:
+    """The serialized records of the TFRecord file at ``location`` (any location of
+    ``flower_data.fs``) from record ``start`` on. Records before ``start`` are skipped by reading
+    their lengths only; fewer records than ``start`` end the iteration (the caller reports the
+    truncation). A damaged or cut record raises ``TFRecordError`` at the ``next`` that meets it;
+    so does an absent file; other storage failures (credentials, network) raise ``fs.StorageError``."""
+    where = fs.display(location)
+    try:
+        f = fs.open_input(location)
+    except fs.StorageError as e:
+        if isinstance(e.__cause__, FileNotFoundError):
+            raise TFRecordError(f"{where} does not exist") from None
+        raise
+    with f:
+        size = f.seek(0, 2)
+        ranges = _Ranges(f, size)
+        offset = 0
+        for _ in range(start):
+            head = ranges.read(offset, 8, ahead=_SKIP_READ)
+            if len(head) < 8:
+                return
+            offset += 8 + 4 + int.from_bytes(head, "little") + 4
+        while offset < size:
+            head = ranges.read(offset, 12)
+            if len(head) < 12:
+                raise TFRecordError(f"truncated record at byte {offset} of {where} (a cut in its length)")
+            if masked_crc32c(head[:8]) != int.from_bytes(head[8:], "little"):
+                raise TFRecordError(f"corrupted record at byte {offset} of {where} (length CRC mismatch)")
+            length = int.from_bytes(head[:8], "little")
+            body = ranges.read(offset + 12, length + 4 + 12)  # with the next record's head, if any
+            if len(body) < length + 4:
+                raise TFRecordError(f"truncated record at byte {offset} of {where} (the file ends inside it)")
+            data = body[:length]
+            if masked_crc32c(data) != int.from_bytes(body[length : length + 4], "little"):
+                raise TFRecordError(f"corrupted record at byte {offset} of {where} (data CRC mismatch)")
+            yield data
+            offset += 12 + length + 4

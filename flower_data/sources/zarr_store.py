@@ -23,6 +23,10 @@ episode whose rows fall in a missing chunk is a ``corrupt_record`` naming the ar
 missing chunk of ``meta/`` is an error when the store is opened. zarr 3 by default does not store a chunk that is all fill value
 (``write_empty_chunks=False``): for a store written that way, option ``missing_chunks: fill``
 reads missing chunks as the fill value, as zarr does.
+
+On object storage (``path`` an ``s3://``, ``gs://``, ``hf://`` or ``http(s)://`` location of
+``flower_data.fs``) the store is a ``zarr_layer.LayerStore`` over the same layer; a storage failure
+that is not about the data (credentials, network) is an ``fs.StorageError``, never a Skip.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from flower_data import fs
 from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
 from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
@@ -93,6 +98,16 @@ def missing_chunks(
     return {name: [o for o in objects[name] if not next(present)] for name in arrays}
 
 
+def absent_chunks(arrays: Mapping[str, Any], start: int, stop: int) -> dict[str, list[tuple[int, int, str]]]:
+    """``missing_chunks`` of arrays of a ``zarr_layer.LayerStore`` after reading rows ``[start, stop)``
+    of each: the objects of those rows that the reads found absent (no request of its own)."""
+    out = {}
+    for name, arr in arrays.items():
+        prefix = f"{arr.path}/" if arr.path else ""
+        out[name] = [o for o in _stored_objects(arr, start, stop) if prefix + o[2] in arr.store.absent]
+    return out
+
+
 class ZarrSource:
     """The one episode sequence of a zarr replay-buffer store."""
 
@@ -113,26 +128,32 @@ class ZarrSource:
         if split != "train":
             raise ValueError(f"dataset {dataset!r}: a zarr store has one split, 'train'; got split {split!r}")
         self.dataset, self.path, self.split = dataset, str(path), split
+        where = fs.display(self.path)
         try:
-            root = zarr.open_group(str(path), mode="r")
+            if fs.is_remote(self.path):
+                from flower_data.sources.zarr_layer import LayerStore
+
+                root = zarr.open_group(store=LayerStore(self.path), mode="r")
+            else:
+                root = zarr.open_group(str(path), mode="r")
             data: Any = root["data"]
             meta: Any = root["meta"]
             ends_arr = meta["episode_ends"]
         except (FileNotFoundError, KeyError, ValueError, TypeError) as e:
             raise ValueError(
-                f"dataset {dataset!r}: {path} is not a replay-buffer zarr store "
+                f"dataset {dataset!r}: {where} is not a replay-buffer zarr store "
                 f"(needs groups data/ and meta/ with meta/episode_ends): {type(e).__name__}: {e}"
             ) from None
-        self._arrays: dict[str, Any] = dict(data.arrays())
+        self._arrays: dict[str, Any] = dict(sorted(data.arrays()))  # a listing's order is the store's
         if not self._arrays:
-            raise ValueError(f"dataset {dataset!r}: {path} has no arrays under data/")
+            raise ValueError(f"dataset {dataset!r}: {where} has no arrays under data/")
         if self._check_chunks:
             metas = {n: meta[n] for n in ("episode_ends", "language") if n in meta and isinstance(meta[n], zarr.Array)}
             for name, gone in missing_chunks(metas).items():
                 if gone:
                     first, stop, key = gone[0]
                     raise ValueError(
-                        f"dataset {dataset!r}: {path} meta/{name} chunk {key} (entries {first}:{stop}) is "
+                        f"dataset {dataset!r}: {where} meta/{name} chunk {key} (entries {first}:{stop}) is "
                         f"missing from the store ({len(gone)} missing chunk(s)); zarr would read it as the "
                         f"fill value. If the store was written with write_empty_chunks=False, set source "
                         f"option missing_chunks: fill"
@@ -140,7 +161,7 @@ class ZarrSource:
         ends = np.asarray(ends_arr[:])
         if ends.ndim != 1 or ends.dtype.kind not in "iu" or (ends < 0).any() or (np.diff(ends) < 0).any():
             raise ValueError(
-                f"dataset {dataset!r}: {path} meta/episode_ends must be a 1-D non-decreasing array of "
+                f"dataset {dataset!r}: {where} meta/episode_ends must be a 1-D non-decreasing array of "
                 f"non-negative integers, got dtype {ends.dtype} shape {ends.shape}"
             )
         self._ends = ends.astype(np.int64)
@@ -150,7 +171,7 @@ class ZarrSource:
             language = [""] * len(self._ends)
         if len(language) != len(self._ends):
             raise ValueError(
-                f"dataset {dataset!r}: {path} meta/language has {len(language)} entries for {len(self._ends)} episodes"
+                f"dataset {dataset!r}: {where} meta/language has {len(language)} entries for {len(self._ends)} episodes"
             )
         self._language = language
         self.step_specs: dict[str, StepSpec] = {}
@@ -195,14 +216,24 @@ class ZarrSource:
             if k != LANGUAGE_KEY and (images or s.kind != "image") and (wanted is None or k in wanted)
         ]
         lo, hi = self._bounds(part.start)[0], self._bounds(part.stop - 1)[1]
-        # Chunks of the slice's rows that the store lacks, per array (zarr reads them as fill).
-        missing = missing_chunks({k: self._arrays[k] for k in arrays}, lo, hi) if self._check_chunks else {}
+        # Chunks of the slice's rows that the store lacks, per array (zarr reads them as fill); on
+        # object storage the reads below find them (``zarr_layer``), so they are not asked first.
+        remote = fs.is_remote(self.path)
+        check = self._check_chunks and not remote
+        missing = missing_chunks({k: self._arrays[k] for k in arrays}, lo, hi) if check else {}
         blocks: dict[str, np.ndarray | None] = {}
         for key in arrays:
             try:
                 blocks[key] = np.asarray(self._arrays[key][lo:hi])
+            except fs.StorageError:
+                raise  # credentials, network: not the data's fault, so not a Skip
             except Exception:  # an unreadable chunk: find the affected episodes one by one below
                 blocks[key] = None
+        if self._check_chunks and remote:
+            read = {k: self._arrays[k] for k in arrays if blocks[k] is not None}
+            # An array whose block read failed may not have asked for every chunk: ask the store.
+            missing = missing_chunks({k: self._arrays[k] for k in arrays if k not in read}, lo, hi)
+            missing.update(absent_chunks(read, lo, hi))
         specs = {k: self.step_specs[k] for k in arrays}
         for i in range(part.start, part.stop):
             episode_id = f"episode {i}"
@@ -245,6 +276,8 @@ class ZarrSource:
                 continue
             try:
                 steps[key] = np.asarray(self._arrays[key][s:e])
+            except fs.StorageError:
+                raise
             except Exception as err:
                 raise EpisodeError(
                     self.dataset,
