@@ -9,7 +9,10 @@ Without a cluster it starts a local Ray itself (on 127.0.0.1, no dashboard):
 
     python pipelines/build_soup.py --manifest manifests/demo.yaml --output data/soups/demo --num-cpus 2
 
-Rerunning into the same --output resumes (verified shards are kept). An --output that holds
+--output may be on object storage (s3://bucket/soups/demo, gs://...; credentials and
+endpoint the standard way: AWS_ACCESS_KEY_ID / AWS_PROFILE, AWS_ENDPOINT_URL for an S3-compatible
+store); every task then writes its shards there itself, and the result is byte-identical to a local
+build. Rerunning into the same --output resumes (verified shards are kept). An --output that holds
 files the build did not write is refused unless --allow-foreign-files (then they are left
 untouched). Every error (bad manifest or options, bad data policy, an output it cannot write, a
 Ray without the CPUs a task asks for) is one line, ``build_soup: error: ...``, and exit status 2.
@@ -22,11 +25,11 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
 
+from flower_data import fs
 from flower_data.build.driver import run_build
 from flower_data.build.executors import Executor
-from flower_data.build.output import inspect_output
+from flower_data.build.output import check_writable, inspect_output
 from flower_data.build.plan import BuildError, BuildOptions
 from flower_data.build.ray_executor import RayResourceError, resolve_address
 from flower_data.manifest import ManifestError, check_sources, load_manifest
@@ -35,7 +38,12 @@ from flower_data.manifest import ManifestError, check_sources, load_manifest
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--manifest", required=True, help="soup manifest (YAML)")
-    p.add_argument("--output", required=True, help="soup folder (created; an existing build there is resumed)")
+    p.add_argument(
+        "--output",
+        required=True,
+        help="soup folder or object-store prefix such as s3://bucket/soups/x (created; an existing build there "
+        "is resumed)",
+    )
     p.add_argument("--data-root", default=None, help="sets ${DATA_ROOT} in the manifest's paths")
     p.add_argument("--shard-size", type=int, default=2000, help="target samples per shard (default 2000)")
     p.add_argument("--max-episodes-per-task", type=int, default=64, help="largest episode range per task (default 64)")
@@ -79,6 +87,32 @@ def check_ray_args(args: argparse.Namespace) -> None:
             )
 
 
+def output_location(arg: str) -> str:
+    """``--output`` as the build takes it: a remote location as given (without empty path parts), a
+    local path made absolute. A scheme the filesystem layer does not know or cannot write, a location
+    without a bucket, and a URL with its ``//`` missing (``s3:/bucket/x`` would be a local folder
+    named ``s3:``) are refused (``ValueError``)."""
+    scheme = fs.scheme_of(arg)
+    if scheme:
+        shown = fs.display(arg)
+        if scheme not in fs.REMOTE_SCHEMES:
+            raise ValueError(f"--output {shown}: unsupported scheme {scheme}:// (use a path, s3://, gs:// or hf://)")
+        if scheme not in fs.WRITABLE_SCHEMES:
+            raise ValueError(f"--output {shown}: {scheme}:// is read-only (write to a path, s3://, gs:// or hf://)")
+        given, rest = arg.split("://", 1)
+        rest, sep, query = rest.partition("?")
+        if not rest.strip("/"):
+            raise ValueError(f"--output {scheme}://: names no bucket (write {scheme}://bucket/prefix)")
+        return f"{given}://{'/'.join(q for q in rest.split('/') if q)}{sep}{query}"  # no empty path part
+    first = arg.split("/", 1)[0]
+    if "://" not in arg and first.endswith(":") and first[:-1].lower() in (*fs.REMOTE_SCHEMES, "file"):
+        raise ValueError(
+            f"--output {arg}: looks like a {first}// location with a slash missing (write {first}//bucket/prefix); "
+            f"no local folder named {first!r} is made"
+        )
+    return os.path.abspath(fs.local_path(arg))
+
+
 def _cause(e: BaseException) -> BaseException:
     # A task's exception arrives wrapped by Ray (a RayTaskError that is also of the task's type); its
     # message is the remote traceback, the original exception is its ``cause``.
@@ -107,8 +141,9 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
         # Everything about the manifest and the options is checked before any Ray work.
         manifest = load_manifest(args.manifest, data_root=args.data_root)
         check_sources(manifest)
+        output = output_location(args.output)
         options = BuildOptions(
-            output=os.path.abspath(args.output),  # printed in full: under a job, cwd is a temporary copy
+            output=output,  # a local one in full: under a job, cwd is a temporary copy
             shard_size=args.shard_size,
             max_episodes_per_task=args.max_episodes_per_task,
             seed=manifest.seed if args.seed is None else args.seed,
@@ -118,12 +153,16 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
         )
         if executor is None:
             check_ray_args(args)
-        # The output too: a foreign folder or one that cannot be created fails before Ray starts.
-        inspect_output(
-            Path(options.output), [d.name for d in manifest.datasets], allow_foreign=args.allow_foreign_files
-        )
-        os.makedirs(options.output, exist_ok=True)
+        # The output too: a foreign folder or one that cannot be created fails before Ray starts; on
+        # object storage a probe object is written and deleted first (credentials, bucket, rights).
+        check_writable(output)
+        inspect_output(output, [d.name for d in manifest.datasets], allow_foreign=args.allow_foreign_files)
+        if not fs.is_remote(output):
+            os.makedirs(output, exist_ok=True)
     except (ManifestError, ValueError) as e:
+        print(f"build_soup: error: {e}", file=sys.stderr)
+        return 2
+    except fs.StorageError as e:
         print(f"build_soup: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
@@ -159,9 +198,9 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
 
             shutdown_ray()
     print(f"build_soup: done in {time.perf_counter() - t0:.1f} s")
-    print(f"  soup index: {result.soup_path}")
-    print(f"  report:     {result.report_path}")
-    print(f"  plots:      {result.plots_dir}")
+    print(f"  soup index: {fs.display(result.soup_path)}")
+    print(f"  report:     {fs.display(result.report_path)}")
+    print(f"  plots:      {fs.display(result.plots_dir)}")
     return 0
 
 

@@ -7,6 +7,10 @@ dataset in plan order (``tally``), applies the skip policy, assigns shard ranges
 pass (``write_pass``), applies the skip policy again, then writes soup.json, each dataset's
 ``dataset_statistics.json`` and the report (``report``), and removes only stale and temporary files
 of its own (``output``).
+
+``options.output`` is a local folder or a location on object storage (``flower_data.fs``): every
+task writes its shards and completion record there itself, and the driver its outputs, so the
+driver never needs a shard locally; the bytes are those of a local build.
 """
 
 from __future__ import annotations
@@ -17,15 +21,16 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from flower_data import fs
 from flower_data.atomic import write_json_atomic
 from flower_data.build.executors import Executor, in_order
 from flower_data.build.output import (
     STATS_FILE,
+    check_writable,
     clash_message,
     inspect_output,
     ledger_path,
@@ -50,11 +55,11 @@ class BuildResult:
 
     index: SoupIndex
     """The soup index as written."""
-    soup_path: Path
-    """``<output>/soup.json``."""
-    report_path: Path
+    soup_path: str
+    """``<output>/soup.json`` (a path, or a remote location)."""
+    report_path: str
     """``<output>/report.md``."""
-    plots_dir: Path
+    plots_dir: str
     """``<output>/plots``."""
     datasets: tuple[DatasetReport, ...]
     """Per-dataset report rows."""
@@ -114,12 +119,13 @@ def run_build(
     # only waits for the passes' tasks, not after them, where it would add to the build's time.
     plotting = threading.Thread(target=_import_plotting, name="import-matplotlib", daemon=True)
     plotting.start()
-    out = Path(options.output)
+    out = options.output
     names = [d.name for d in manifest.datasets]
     found = inspect_output(out, names, allow_foreign=options.allow_foreign_files)
     if found.foreign:
         log(f"output: {len(found.foreign)} file(s) this build did not write are left untouched")
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out)  # on object storage: credentials, bucket and rights, before any task
+    fs.makedirs(out)
     ctx = BuildContext(manifest=manifest, options=options)
 
     phases: dict[str, float] = {}
@@ -156,7 +162,7 @@ def run_build(
     # rerun after a crash knows them for its own (and removes those it does not keep).
     planned = {n: {s for p in plans if p.task.dataset == n for s in p.shard_names()} for n in names}
     for n in names:
-        clash = sorted(p for p in (out / s for s in planned[n]) if p in found.foreign)
+        clash = sorted(p for p in (fs.join(out, s) for s in planned[n]) if p in found.foreign)
         if clash:
             raise BuildError(clash_message(out, clash[0]))
         write_json_atomic(ledger_path(out, n), {"dataset": n, "shards": sorted(found.owned[n] | planned[n])})
@@ -199,7 +205,7 @@ def run_build(
         if removed:
             log(f"  {n}: removed {len(removed)} stale file(s) from an earlier build")
         write_json_atomic(ledger_path(out, n), {"dataset": n, "shards": sorted(keep)})
-        write_json_atomic(out / n / STATS_FILE, statistics.to_openvla_dict(n), indent=2)
+        write_json_atomic(fs.join(out, n, STATS_FILE), statistics.to_openvla_dict(n), indent=2)
         soup_datasets.append(
             SoupDataset(
                 name=n,
@@ -246,14 +252,14 @@ def run_build(
         action_spaces=tuple(spaces),
         datasets=tuple(soup_datasets),
     )
-    soup_path = write_soup(out / "soup.json", index)
+    soup_path = str(write_soup(fs.join(out, "soup.json"), index))
     elapsed = time.perf_counter() - t_start
     plotting.join()
     report_path, plots_dir = write_report(out, index, reports, options=options, seconds=elapsed)
     temps = remove_temps(out, found.foreign)
     if temps:
         log(f"removed {len(temps)} temporary file(s) left by an earlier run")
-    assert (out / STATE_DIR).is_dir()
+    assert fs.is_remote(out) or fs.is_dir(fs.join(out, STATE_DIR))
     phases["outputs"] = time.perf_counter() - t_start - sum(phases.values())
     return BuildResult(
         index=index,

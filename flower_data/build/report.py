@@ -8,21 +8,25 @@
                                   stored (resized, JPEG) primary image and the instruction
 
 Timings live here and only here (soup.json and the shards must be byte-identical across builds).
+The output may be on object storage (``flower_data.fs``): plots and report are then uploaded whole,
+and the contact sheet streams the few samples it shows from the first shards.
 """
 
 from __future__ import annotations
 
+import io
 import os
 import textwrap
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from flower_data import fs
 from flower_data.build.plan import BuildOptions
 from flower_data.build.write_pass import HIST_EDGES
-from flower_data.shards import read_shard
+from flower_data.shards import ShardFormatError, ShardSample, decode_sample, iter_tar, read_shard
 from flower_data.soup import SoupIndex
 
 #: Samples per dataset on the contact sheet.
@@ -66,6 +70,7 @@ def render_markdown(
     lines = [
         f"# Soup build report: {index.name}",
         "",
+        f"- output: `{fs.display(options.output)}`",
         f"- manifest sha256: `{index.manifest_sha256}`",
         f"- chunk length {index.chunk_length}, image size {index.image_size[0]}x{index.image_size[1]}, "
         f"JPEG quality {options.jpeg_quality}, shard size {options.shard_size}, seed {options.seed}, "
@@ -123,7 +128,7 @@ def render_markdown(
     return "\n".join(lines) + "\n"
 
 
-def plot_action_hist(path: Path, dataset: str, hist: np.ndarray, dim_names: Sequence[str]) -> None:
+def plot_action_hist(path: str, dataset: str, hist: np.ndarray, dim_names: Sequence[str]) -> None:
     """One bar chart per action dimension of counts over ``HIST_EDGES``."""
     import matplotlib
 
@@ -152,10 +157,22 @@ def plot_action_hist(path: Path, dataset: str, hist: np.ndarray, dim_names: Sequ
     plt.close(fig)
 
 
-def plot_contact_sheet(path: Path, index: SoupIndex, root: Path, per_dataset: int = SHEET_SAMPLES) -> None:
-    """Images and instructions of the first samples of each dataset's first shard."""
-    import io
+def _first_samples(location: str) -> Iterator[ShardSample]:
+    """The samples of a shard in stored order, read only as far as they are taken (a remote shard
+    is streamed)."""
+    if not fs.is_remote(location):
+        yield from read_shard(location)
+        return
+    with fs.open_stream(location) as f:
+        try:
+            for raw in iter_tar(f, strict=True):
+                yield decode_sample(raw)
+        except ShardFormatError as e:
+            raise e.in_shard(fs.display(location)) from e
 
+
+def plot_contact_sheet(path: str, index: SoupIndex, root: str, per_dataset: int = SHEET_SAMPLES) -> None:
+    """Images and instructions of the first samples of each dataset's first shard."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -168,7 +185,7 @@ def plot_contact_sheet(path: Path, index: SoupIndex, root: Path, per_dataset: in
     )
     for r, d in enumerate(rows):
         samples = []
-        for s in read_shard(root / d.shards[0].name):
+        for s in _first_samples(fs.join(root, d.shards[0].name)):
             samples.append(s)
             if len(samples) == per_dataset:
                 break
@@ -187,7 +204,13 @@ def plot_contact_sheet(path: Path, index: SoupIndex, root: Path, per_dataset: in
     plt.close(fig)
 
 
-def _save(fig: object, path: Path) -> None:
+def _save(fig: object, location: str) -> None:
+    if fs.is_remote(location):
+        buf = io.BytesIO()
+        fig.savefig(buf, dpi=90, format="png")  # type: ignore[attr-defined]
+        fs.write_bytes(location, buf.getvalue())
+        return
+    path = Path(location)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.stem}.{os.getpid()}.tmp.png"
     fig.savefig(tmp, dpi=90)  # type: ignore[attr-defined]
@@ -195,22 +218,26 @@ def _save(fig: object, path: Path) -> None:
 
 
 def write_report(
-    output: Path, index: SoupIndex, reports: Sequence[DatasetReport], *, options: BuildOptions, seconds: float
-) -> tuple[Path, Path]:
-    """Write plots/ and report.md under ``output``; returns their paths."""
-    plots = output / "plots"
+    output: str, index: SoupIndex, reports: Sequence[DatasetReport], *, options: BuildOptions, seconds: float
+) -> tuple[str, str]:
+    """Write plots/ and report.md under ``output`` (a local folder or a remote location); returns their
+    locations."""
+    plots = fs.join(output, "plots")
     names: list[str] = []
     by_name = {r.name: r for r in reports}
     for d in index.datasets:
         space = index.action_space(d.action_space)
         name = f"actions_{d.name}.png"
-        plot_action_hist(plots / name, d.name, by_name[d.name].hist, space.dim_names)
+        plot_action_hist(fs.join(plots, name), d.name, by_name[d.name].hist, space.dim_names)
         names.append(name)
-    plot_contact_sheet(plots / "contact_sheet.png", index, output)
+    plot_contact_sheet(fs.join(plots, "contact_sheet.png"), index, output)
     names.append("contact_sheet.png")
     text = render_markdown(index, reports, options=options, seconds=seconds, plots=names)
-    report = output / "report.md"
-    tmp = output / f".report.md.{os.getpid()}.tmp"
+    report = fs.join(output, "report.md")
+    if fs.is_remote(report):
+        fs.write_bytes(report, text.encode("utf-8"))
+        return report, plots
+    tmp = Path(output) / f".report.md.{os.getpid()}.tmp"
     tmp.write_text(text)
     os.replace(tmp, report)
     return report, plots

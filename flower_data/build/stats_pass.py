@@ -17,11 +17,11 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import asdict, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from flower_data import fs
 from flower_data.atomic import write_json_atomic
 from flower_data.build.output import read_json
 from flower_data.build.plan import BUILD_FORMAT, STATE_DIR, BuildContext, BuildError, BuildTask, digest
@@ -98,7 +98,7 @@ class _StatsBlock:
 def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
     """Statistics part of one slice (JSON-able; cached under ``_build/stats`` for resume)."""
     fp = stats_fingerprint(ctx, task)
-    cache = Path(ctx.options.output) / STATE_DIR / "stats" / task.dataset / f"{task.task_id}.json"
+    cache = fs.join(ctx.options.output, STATE_DIR, "stats", task.dataset, f"{task.task_id}.json")
     cached = read_json(cache)
     if isinstance(cached, dict) and cached.get("fingerprint") == fp:
         return cached

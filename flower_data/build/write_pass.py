@@ -19,11 +19,11 @@ import math
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from flower_data import fs
 from flower_data.atomic import write_json_atomic
 from flower_data.build.frames import declared_frame_sizes, encode_frames
 from flower_data.build.output import read_json
@@ -34,7 +34,7 @@ from flower_data.build.tally import DatasetTally
 from flower_data.chunking import chunk_actions
 from flower_data.episode import Episode, EpisodeError, Skip
 from flower_data.normalize import normalize
-from flower_data.shards import ShardInfo, ShardSample, shard_name, verify_shard, write_shard
+from flower_data.shards import ShardInfo, ShardSample, sha256_stream, shard_name, verify_shard, write_shard
 from flower_data.standardize import standardize
 from flower_data.stats import ArrayStats, RunningStats
 
@@ -124,8 +124,23 @@ def assign_shards(ctx: BuildContext, tasks: Sequence[BuildTask], ds: DatasetTall
     return plans
 
 
-def record_path(output: str, task: BuildTask) -> Path:
-    return Path(output) / STATE_DIR / "done" / task.dataset / f"{task.task_id}.json"
+def record_path(output: str, task: BuildTask) -> str:
+    return fs.join(output, STATE_DIR, "done", task.dataset, f"{task.task_id}.json")
+
+
+def shard_verifies(location: str, expected: ShardInfo) -> bool:
+    """``verify_shard`` for a local path or a remote location (there: its listed size, then its bytes
+    streamed and hashed; a read that fails counts as not verified, and the task is redone)."""
+    if not fs.is_remote(location):
+        return verify_shard(location, expected)
+    try:
+        found = fs.stat(location)
+        if found is None or found.size != expected.bytes:
+            return False
+        with fs.open_stream(location, buffer_size=8 << 20) as f:
+            return sha256_stream(f) == expected.sha256
+    except OSError:
+        return False
 
 
 def finished_record(output: str, plan: WritePlan) -> dict[str, Any] | None:
@@ -134,7 +149,7 @@ def finished_record(output: str, plan: WritePlan) -> dict[str, Any] | None:
     if not isinstance(rec, dict) or rec.get("fingerprint") != plan.fingerprint:
         return None
     for s in rec["shards"]:
-        if not verify_shard(Path(output) / s["name"], ShardInfo.from_dict(s)):
+        if not shard_verifies(fs.join(output, s["name"]), ShardInfo.from_dict(s)):
             return None
     return rec
 
@@ -241,7 +256,7 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
     order = sample_order(ctx.options.seed, task.dataset, task.ordinal, len(samples))
     shards: list[dict[str, Any]] = []
     for name, idx in zip(plan.shard_names(k), np.array_split(order, k) if k else [], strict=True):
-        info = write_shard(Path(out) / name, (samples[i] for i in idx), name=name)
+        info = write_shard(fs.join(out, name), (samples[i] for i in idx), name=name)
         shards.append(info.to_dict())
     rec = {
         "fingerprint": plan.fingerprint,

@@ -2,7 +2,9 @@
 
 Every tar header field is fixed (mtime 0, uid/gid 0, fixed user/group names, mode 0444), so the
 same samples always give the same bytes. A shard is written under a temporary name in its own
-folder and renamed into place: it is either complete or absent.
+folder and renamed into place: it is either complete or absent. On object storage (a remote
+location, ``flower_data.fs``) the same bytes are staged and sent as one upload, with the same
+guarantee.
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ import tarfile
 import uuid
 from collections.abc import Iterable
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO
 
+from flower_data import fs
 from flower_data.shards.format import ShardInfo, ShardSample, encode_sample
 
 # Fixed tar header metadata: with these, a shard's bytes depend on its samples alone.
@@ -27,7 +30,7 @@ class _HashingWriter:
     """A write-only file that hashes and counts what goes through it, so the shard's SHA-256 and
     size are known when the last byte is written (no second read of the file)."""
 
-    def __init__(self, f: BinaryIO) -> None:
+    def __init__(self, f: IO[bytes]) -> None:
         self._f = f
         self.sha256 = hashlib.sha256()
         self.size = 0
@@ -63,35 +66,24 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
     member, and the SHA-256 taken while writing instead of re-reading the file. Member headers come
     from :class:`_Headers`, which splices name and size into a header ``tarfile`` built.
     """
+    if fs.is_remote(path):
+        where = os.fspath(path)
+        with fs.atomic_writer(where) as f:  # uploaded whole when the block ends, nothing on an error
+            out, count = _write_tar(f, samples, where)
+        return ShardInfo(
+            name=name if name is not None else fs.basename(where),
+            samples=count,
+            bytes=out.size,
+            sha256=out.sha256.hexdigest(),
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    count = 0
-    seen: set[str] = set()
     try:
         with open(tmp, "wb") as f:
-            out = _HashingWriter(f)
-            # Plain "w" on a file object writes straight to it, the same bytes as TarWriter's "w|" stream.
-            tar = tarfile.open(fileobj=out, mode="w")  # type: ignore[call-overload]  # noqa: SIM115
-            try:
-                headers = _Headers(tar)
-                for s in samples:
-                    if s.key in seen:
-                        raise ValueError(f"write_shard {path}: sample key {s.key!r} appears twice")
-                    seen.add(s.key)
-                    members = encode_sample(s)
-                    del members["__key__"]
-                    for member in sorted(members):
-                        data = members[member]
-                        assert isinstance(data, bytes)
-                        _add_member(tar, headers.header(f"{s.key}.{member}", len(data)), data)
-                    count += 1
-            finally:
-                tar.close()  # also on failure, so the tar stream does not write into a closed file later
+            out, count = _write_tar(f, samples, str(path))
             f.flush()
             os.fsync(f.fileno())
-        if count == 0:
-            raise ValueError(f"write_shard {path}: no samples given; an empty shard is a planning error")
         size, digest = out.size, out.sha256.hexdigest()
         assert size == tmp.stat().st_size
         os.replace(tmp, path)
@@ -99,6 +91,34 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
         if tmp.exists():
             tmp.unlink()
     return ShardInfo(name=name if name is not None else path.name, samples=count, bytes=size, sha256=digest)
+
+
+def _write_tar(f: IO[bytes], samples: Iterable[ShardSample], where: str) -> tuple[_HashingWriter, int]:
+    """The tar of ``samples`` written into ``f``: its hashing writer (size, SHA-256) and sample count.
+    Raises ``ValueError`` on a repeated key or no sample at all (the caller then writes nothing)."""
+    count = 0
+    seen: set[str] = set()
+    out = _HashingWriter(f)
+    # Plain "w" on a file object writes straight to it, the same bytes as TarWriter's "w|" stream.
+    tar = tarfile.open(fileobj=out, mode="w")  # type: ignore[call-overload]  # noqa: SIM115
+    try:
+        headers = _Headers(tar)
+        for s in samples:
+            if s.key in seen:
+                raise ValueError(f"write_shard {where}: sample key {s.key!r} appears twice")
+            seen.add(s.key)
+            members = encode_sample(s)
+            del members["__key__"]
+            for member in sorted(members):
+                data = members[member]
+                assert isinstance(data, bytes)
+                _add_member(tar, headers.header(f"{s.key}.{member}", len(data)), data)
+            count += 1
+    finally:
+        tar.close()  # also on failure, so the tar stream does not write into a closed file later
+    if count == 0:
+        raise ValueError(f"write_shard {where}: no samples given; an empty shard is a planning error")
+    return out, count
 
 
 def _add_member(tar: tarfile.TarFile, header: bytes, data: bytes) -> None:
