@@ -13,6 +13,10 @@ One JSON object per logged step (means over the steps since the previous line, o
     step_time         seconds per optimiser step over the window (rank 0)
     time              wall-clock UNIX time
 
+The same scalars go to the experiment trackers of run.log_with (`make_trackers`: accelerate's
+tracker objects, handed to `Accelerator(log_with=...)`): tensorboard into RUN/tensorboard, wandb,
+trackio and mlflow under run.tracker_project, the run named after RUN's folder.
+
 Plot on demand: `python -m flower_train.metrics plot RUN [--out PNG]` (default RUN/plots/training.png);
 the schedule of a preset: `python -m flower_train.metrics schedule --preset flower --out PNG`.
 """
@@ -28,6 +32,43 @@ from typing import Any
 
 METRICS = "metrics.jsonl"
 PLOT = "plots/training.png"
+TENSORBOARD = "tensorboard"  # RUN/tensorboard
+# run.log_with name -> the module it needs (pip package of the same name; `flower-pretrain[trackers]`).
+TRACKER_MODULES = {"tensorboard": "tensorboard", "wandb": "wandb", "trackio": "trackio", "mlflow": "mlflow"}
+
+
+def make_trackers(names: Iterable[str], run_dir: str | Path, *, project: str) -> list[Any]:
+    """accelerate's tracker objects for run.log_with (not started: `Accelerator.init_trackers` starts
+    them on the main process). ConfigError for an unknown name or a tracker whose package is missing."""
+    import importlib.util
+
+    from flower_train.train_config import ConfigError, check_trackers
+
+    names = [n for n in dict.fromkeys(names) if n != "none"]
+    check_trackers(names)
+    missing = [n for n in names if importlib.util.find_spec(TRACKER_MODULES[n]) is None]
+    if missing:
+        pkgs = " ".join(TRACKER_MODULES[n] for n in missing)
+        raise ConfigError(
+            f"run.log_with names {', '.join(missing)} but {pkgs} is not installed here: pip install {pkgs} "
+            f"(wandb and mlflow also come with pip install 'flower-pretrain[trackers]'), or drop it with "
+            f"--set run.log_with=<the others, or none>"
+        )
+    from accelerate.tracking import MLflowTracker, TensorBoardTracker, TrackioTracker, WandBTracker
+
+    run_dir = Path(run_dir)
+    name = run_dir.resolve().name
+    out: list[Any] = []
+    for n in names:
+        if n == "tensorboard":
+            out.append(TensorBoardTracker(TENSORBOARD, str(run_dir)))
+        elif n == "wandb":
+            out.append(WandBTracker(project, name=name, dir=str(run_dir)))
+        elif n == "trackio":
+            out.append(TrackioTracker(project, name=name))
+        else:  # mlflow: the store is MLFLOW_TRACKING_URI's (mlflow's default otherwise)
+            out.append(MLflowTracker(experiment_name=project, run_name=name))
+    return out
 
 
 class MetricsWriter:

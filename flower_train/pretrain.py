@@ -1,13 +1,16 @@
 """Pretrain FLOWER on a soup with accelerate: the command line, config resolution and the run's setup.
 
     python -m flower_train.pretrain --preset debug --soup data/demo/soup/soup.json --output runs/demo --max-steps 300
-    accelerate launch -m flower_train.pretrain --preset flower --soup SOUP.json --output RUN [--set key=value ...]
+    accelerate launch --mixed_precision bf16 -m flower_train.pretrain --preset flower --soup SOUP.json --output RUN [--set k=v ...]
     accelerate launch --multi_gpu --num_processes 2 -m flower_train.pretrain ...   # also on CPU (gloo)
     ... --resume auto        # continue from RUN's newest checkpoint that verifies (fresh start if none)
 
-Writes RUN/config.json (the resolved config), RUN/metrics.jsonl (flower_train/metrics.py),
-RUN/tensorboard/, RUN/checkpoints/step-<k>/ (flower_train/checkpoint.py), RUN/final/ (the model's
-save_pretrained, with the soup's statistics and action spaces) and RUN/plots/training.png.
+Writes RUN/config.json (the resolved config), RUN/metrics.jsonl (flower_train/metrics.py), the
+trackers' logs of run.log_with (RUN/tensorboard/ by default), RUN/checkpoints/step-<k>/
+(flower_train/checkpoint.py), RUN/final/ (the model's save_pretrained, with the soup's statistics
+and action spaces) and RUN/plots/training.png. accelerate's launcher settings are obeyed (mixed
+precision: `resolve_mixed_precision`); FSDP, DeepSpeed and Megatron-LM launches are refused
+(`check_launcher`).
 The optimisation itself (steps, metrics window, checkpoints, export) is flower_train/trainer.py;
 docs/pretrain.md describes the run.
 """
@@ -41,14 +44,17 @@ from flower_train.train_config import (
 
 # Keys that may change between a run and its resumption without breaking exactness of what follows.
 RESUMABLE_CHANGES = {"run.max_steps", "run.keep_last", "run.save_every", "run.log_every", "run.tensorboard", "run.plot"}
-# Loader checks and timeouts: they change nothing a good soup yields.
-RESUMABLE_CHANGES |= {"run.verify", "run.stall_timeout_s"}
+RESUMABLE_CHANGES |= {"run.log_with", "run.tracker_project"}  # where the metrics also go
+# Loader checks, timeouts and the shard cache: they change nothing a good soup yields.
+RESUMABLE_CHANGES |= {"run.verify", "run.stall_timeout_s", "run.cache_dir", "run.cache_limit_bytes"}
+# Where augmentation runs: the same samples and draws, the same pixels (flower_train/augment_device.py).
+RESUMABLE_CHANGES |= {"run.augment_on"}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m flower_train.pretrain", description=__doc__.split("\n")[0])
     p.add_argument("--preset", required=True, choices=["debug", "flower"], help="model + optimisation + run preset")
-    p.add_argument("--soup", required=True, help="soup.json (local path or http(s) URL)")
+    p.add_argument("--soup", required=True, help="soup.json or its folder (local path, http(s) URL, s3:// gs:// hf://)")
     p.add_argument("--output", required=True, help="run folder RUN")
     p.add_argument("--max-steps", type=int, help="shortcut for --set run.max_steps=N")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
@@ -69,23 +75,103 @@ def resolve_config(args: argparse.Namespace) -> TrainConfig:
 # --- accelerate --------------------------------------------------------------------------------
 
 
+_TRUE = {"1", "true", "yes", "y", "on", "t"}  # accelerate's str_to_bool
+# What the trainer does not do right, as accelerate's launcher passes it on:
+# name -> (environment variable, launch flag, config file's distributed_type).
+_REFUSED = {
+    "FSDP": ("ACCELERATE_USE_FSDP", "--use_fsdp", "FSDP"),
+    "DeepSpeed": ("ACCELERATE_USE_DEEPSPEED", "--use_deepspeed", "DEEPSPEED"),
+    "Megatron-LM": ("ACCELERATE_USE_MEGATRON_LM", "--use_megatron_lm", "MEGATRON_LM"),
+}
+
+
+def check_launcher(env: Mapping[str, str] | None = None) -> None:
+    """ConfigError for an accelerate launch (flags or config file) the trainer would get wrong:
+    FSDP, DeepSpeed or Megatron-LM (two AdamWs with their own schedules and per-side gradient clipping
+    are not done right under them), and accelerate's own gradient accumulation (ours is
+    optim.grad_accum; accelerate's would also divide every loss)."""
+    env = os.environ if env is None else env
+    for name, (var, flag, kind) in _REFUSED.items():
+        if env.get(var, "").strip().lower() in _TRUE:
+            raise ConfigError(
+                f"the launcher asks for {name} ({var}={env[var]}: `accelerate launch {flag}` or a config file "
+                f"whose distributed_type is {kind}), which pretrain does not "
+                "support: its two AdamW optimisers (Flow Transformer and VLM sides, each with its own schedule) and "
+                "per-side gradient clipping are not done right under it. Launch plain data parallel instead: "
+                "`accelerate launch --multi_gpu --num_processes N` (or a config with distributed_type MULTI_GPU)"
+            )
+    steps = env.get("ACCELERATE_GRADIENT_ACCUMULATION_STEPS", "1").strip() or "1"
+    if steps != "1":
+        raise ConfigError(
+            f"ACCELERATE_GRADIENT_ACCUMULATION_STEPS={steps}: pretrain accumulates itself; set "
+            f"run.global_batch_size (or optim.grad_accum) instead and unset the variable"
+        )
+
+
+_MIXED = {"bf16": "bf16", "fp32": "no"}
+
+
+def resolve_mixed_precision(precision: str, env: Mapping[str, str] | None = None, *, cuda: bool) -> tuple[str, str]:
+    """(accelerate's mixed_precision, where it came from) for run.precision and the launcher's setting.
+
+    The launcher passes `accelerate launch --mixed_precision` or its config file's value on as
+    ACCELERATE_MIXED_PRECISION (and sets "no" when neither names one). run.precision=auto (every
+    preset's) takes it; without it (a plain `python -m` or torchrun), bf16 on GPU and no on CPU.
+    run.precision=bf16|fp32 given explicitly wins over the launcher's "no" and must agree with any
+    other value. fp16 and fp8 are refused: the two optimisers' gradients would be unscaled twice.
+    """
+    env = os.environ if env is None else env
+    launcher = env.get("ACCELERATE_MIXED_PRECISION", "").strip().lower() or None
+    if launcher is not None and launcher not in ("no", "bf16"):
+        raise ConfigError(
+            f"mixed precision {launcher!r} from the launcher (ACCELERATE_MIXED_PRECISION): pretrain supports bf16 "
+            "or no (fp32); fp16's loss scaler cannot unscale the two optimisers' gradients once per step. Use "
+            "`accelerate launch --mixed_precision bf16` (or `no`)"
+        )
+    if precision == "auto":
+        if launcher is not None:
+            return launcher, "the launcher (ACCELERATE_MIXED_PRECISION)"
+        return ("bf16" if cuda else "no"), f"run.precision=auto on {'GPU' if cuda else 'CPU'}"
+    mixed = _MIXED[precision]
+    if launcher not in (None, "no", mixed):
+        raise ConfigError(
+            f"run.precision={precision} disagrees with the launcher's mixed precision {launcher!r} "
+            "(ACCELERATE_MIXED_PRECISION: `accelerate launch --mixed_precision` or its config file); "
+            "set one of them (run.precision=auto follows the launcher)"
+        )
+    return mixed, f"run.precision={precision}"
+
+
 def make_accelerator(cfg: TrainConfig, run_dir: Path) -> Any:
     from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs, ProjectConfiguration
+    from accelerate.utils import DistributedDataParallelKwargs, DistributedType, ProjectConfiguration
 
-    cuda = torch.cuda.is_available()
-    precision = cfg.run.precision
-    mixed = {"auto": "bf16" if cuda else "no", "bf16": "bf16", "fp32": "no"}[precision]
-    return Accelerator(
+    from flower_train.metrics import make_trackers
+
+    check_launcher()  # before Accelerator(): with DeepSpeed asked for it would import deepspeed first
+    cuda = _use_cuda()
+    mixed, _ = resolve_mixed_precision(cfg.run.precision, cuda=cuda)
+    trackers = make_trackers(cfg.run.log_with, run_dir, project=cfg.run.tracker_project) if cfg.run.tensorboard else []
+    acc = Accelerator(
         # Without a GPU, cpu=True is what makes accelerate join the launcher's process group (gloo);
         # otherwise each process of `accelerate launch --multi_gpu` would believe it is alone.
         cpu=not cuda,
         mixed_precision=mixed,
-        log_with="tensorboard" if cfg.run.tensorboard else None,
+        log_with=trackers or None,
         project_config=ProjectConfiguration(project_dir=str(run_dir), logging_dir=str(run_dir)),
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.run.find_unused_parameters)],
         step_scheduler_with_optimizer=False,
     )
+    if acc.distributed_type in (DistributedType.FSDP, DistributedType.DEEPSPEED, DistributedType.MEGATRON_LM):
+        raise ConfigError(
+            f"accelerate set up {acc.distributed_type.value}, which pretrain does not support (docs/pretrain.md)"
+        )
+    return acc
+
+
+def _use_cuda() -> bool:
+    """A GPU is there and the launcher did not ask for CPU (`accelerate launch --cpu`: ACCELERATE_USE_CPU)."""
+    return torch.cuda.is_available() and os.environ.get("ACCELERATE_USE_CPU", "").strip().lower() not in _TRUE
 
 
 def check_world_size(num_processes: int, env: Mapping[str, str] | None = None) -> None:
@@ -192,13 +278,19 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
     from flower_train.model.hub import HubUnavailableError
     from flower_train.trainer import Trainer
 
+    check_launcher()  # an FSDP / DeepSpeed launch is refused before anything is written
     run_dir.mkdir(parents=True, exist_ok=True)
     acc = make_accelerator(cfg, run_dir)
     check_world_size(acc.num_processes)
     rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
     cfg = resolve_batch(cfg, world)  # run.global_batch_size -> optim.grad_accum for this world size
     run, optim = cfg.run, cfg.optim
+    _, source = resolve_mixed_precision(run.precision, cuda=_use_cuda())
+    mixed = str(acc.mixed_precision)  # what accelerate runs: make_accelerator passed it the same resolution
     if main:
+        _say(f"mixed precision {mixed} (from {source})")
+        if mixed == "no" and run.precision == "auto" and acc.device.type == "cuda":
+            _say("fp32 on a GPU because the launcher said so: `accelerate launch --mixed_precision bf16` for bf16")
         _say(
             f"effective batch {effective_batch(cfg, world)} samples per optimiser step = run.batch_size "
             f"{run.batch_size} × optim.grad_accum {optim.grad_accum} × {world} process(es)"
@@ -222,6 +314,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
     if main:
         record = {"preset": preset, "soup": soup_path, "world_size": world, **cfg_dict}
         record["effective_batch_size"] = effective_batch(cfg, world)
+        record["mixed_precision"] = {"mode": mixed, "source": source}
         write_run_json(run_dir / "config.json", record)
 
     space_names = [s.name for s in soup.action_spaces]
@@ -234,7 +327,8 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
     loader_kwargs: dict[str, Any] = {"batch_size": run.batch_size, "rank": rank, "world_size": world}
     loader_kwargs |= {"num_workers": run.num_workers, "seed": run.seed, "train": True, "cache_dir": run.cache_dir}
-    loader_kwargs |= {"verify": run.verify, "stall_timeout_s": run.stall_timeout_s}
+    loader_kwargs |= {"verify": run.verify, "stall_timeout_s": run.stall_timeout_s, "augment_on": run.augment_on}
+    loader_kwargs["cache_limit_bytes"] = run.cache_limit_bytes
     loader_kwargs["pin_memory"] = acc.device.type == "cuda"
     if run.shuffle_buffer is not None:
         loader_kwargs["shuffle_buffer"] = run.shuffle_buffer

@@ -22,7 +22,7 @@ Trainer API:
     actions_BHA = policy.sample(batch, steps=4, generator=g)       # clamped to [-1, 1], 0 beyond dims
     policy.named_flow_parameters(), policy.named_vlm_parameters()   # the two AdamW sides (flower_train/optim.py)
     policy.no_weight_decay_names()                                  # exempt from the flow side's weight decay
-    policy.save_pretrained(dir); FlowerPolicy.from_pretrained(dir)
+    policy.save_pretrained(dir); FlowerPolicy.from_pretrained(dir | 'org/name'); policy.push_to_hub('org/name')
     policy.unnormalize(actions_BHA, batch["dataset"])
     chunk_HD = policy.predict_action(frames, instruction, dataset=name, seed=0)  # raw units (model/predict.py)
 
@@ -56,7 +56,7 @@ from flower_train.model.flow_transformer import (
     SpaceRMSNorm,
     stateless_layer_norm,
 )
-from flower_train.model.hub import resolve_pretrained, snapshot_dir
+from flower_train.model.hub import push_to_hub, resolve_pretrained, snapshot_dir
 from flower_train.model.predict import (
     Request,
     coerce_dataset_records,
@@ -397,6 +397,29 @@ class FlowerPolicy(nn.Module):
         (out / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=False))
         self.tokenizer.save_pretrained(str(out / TOKENIZER_DIR))
         return out
+
+    def push_to_hub(
+        self,
+        repo_id: str,
+        *,
+        token: str | None = None,
+        private: bool | None = None,
+        revision: str | None = None,
+        commit_message: str | None = None,
+        create_pr: bool = False,
+    ) -> Any:
+        """`save_pretrained` into a temporary folder, then huggingface_hub's ``create_repo`` (kept when it
+        exists) and ``upload_folder`` of those files in one commit; returns its ``CommitInfo``. Offline
+        (``HF_HUB_OFFLINE``): `HubUnavailableError` at once (flower_train/model/hub.py)."""
+        return push_to_hub(
+            self,
+            repo_id,
+            token=token,
+            private=private,
+            revision=revision,
+            commit_message=commit_message,
+            create_pr=create_pr,
+        )
 
     @classmethod
     def from_pretrained(

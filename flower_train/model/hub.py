@@ -18,12 +18,27 @@ For a hub id, in order:
 
 The cache is the one huggingface_hub uses (``HF_HUB_CACHE``, else ``HF_HOME``/hub), read from the
 environment at call time.
+
+Publishing goes the other way through huggingface_hub's API (``HfApi.create_repo`` then
+``HfApi.upload_folder``), with our layout as it is (model.safetensors, config.json, tokenizer/ and,
+for a run's export, training.json):
+
+    policy.push_to_hub("org/flower-run")                          # save_pretrained into a temp dir, upload
+    upload_checkpoint("runs/flower/final", "org/flower-run")      # a saved checkpoint as it is
+    python -m flower_train.model.hub push runs/flower/final org/flower-run [--private] [--revision BRANCH]
+
+Offline (``HF_HUB_OFFLINE``) a push fails at once with :class:`HubUnavailableError`.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
+import sys
+import tempfile
 from pathlib import Path
+from typing import Any
 
 from huggingface_hub import constants
 
@@ -127,3 +142,101 @@ def snapshot_dir(name: str, *, setting: str) -> str:
         return str(snapshot_download(resolved, cache_dir=hub_cache_dir()))
     except Exception as e:
         raise HubUnavailableError(_advice(name, setting, f"its download failed ({type(e).__name__}: {e})")) from e
+
+
+# --- publishing ----------------------------------------------------------------------------------
+
+# What a checkpoint folder holds (FlowerPolicy.save_pretrained; training.json from a run's export).
+# flower.py names the same files; it imports this module, so the names are repeated, not imported.
+CHECKPOINT_FILES = ("model.safetensors", "config.json", "training.json", "tokenizer/*")
+
+
+def _check_checkpoint(directory: Path) -> None:
+    meta = directory / "config.json"
+    if not (directory / "model.safetensors").is_file() or not meta.is_file():
+        raise ValueError(f"{directory}: not a FlowerPolicy checkpoint (needs model.safetensors and config.json)")
+    fmt = json.loads(meta.read_text()).get("format")
+    if fmt != "flower_policy":
+        raise ValueError(f"{meta}: format {fmt!r}, expected 'flower_policy' (a FlowerPolicy.save_pretrained folder)")
+
+
+def upload_checkpoint(
+    directory: str | Path,
+    repo_id: str,
+    *,
+    token: str | None = None,
+    private: bool | None = None,
+    revision: str | None = None,
+    commit_message: str | None = None,
+    create_pr: bool = False,
+) -> Any:
+    """Create ``repo_id`` (a model repo; kept when it exists) and upload the checkpoint folder's files
+    (`CHECKPOINT_FILES`) in one commit; tokenizer files of an earlier push that this checkpoint lacks
+    are deleted in it. Returns huggingface_hub's ``CommitInfo``."""
+    src = Path(directory)
+    _check_checkpoint(src)
+    if hub_offline():
+        raise HubUnavailableError(
+            f"push_to_hub({repo_id!r}): huggingface_hub is offline (HF_HUB_OFFLINE); publishing needs the network"
+        )
+    from huggingface_hub import HfApi
+
+    api = HfApi(token=token)
+    api.create_repo(repo_id, repo_type="model", private=private, exist_ok=True)
+    return api.upload_folder(
+        repo_id=repo_id,
+        folder_path=str(src),
+        repo_type="model",
+        revision=revision,
+        commit_message=commit_message or f"FlowerPolicy checkpoint from {src.name}",
+        create_pr=create_pr,
+        allow_patterns=list(CHECKPOINT_FILES),
+        delete_patterns=["tokenizer/*"],
+    )
+
+
+def push_to_hub(policy: Any, repo_id: str, **kwargs: Any) -> Any:
+    """``policy.save_pretrained`` into a temporary folder, then `upload_checkpoint` of it."""
+    if hub_offline():  # before the save: a large model takes a while to write
+        raise HubUnavailableError(
+            f"push_to_hub({repo_id!r}): huggingface_hub is offline (HF_HUB_OFFLINE); publishing needs the network"
+        )
+    with tempfile.TemporaryDirectory(prefix="flower-push-") as tmp:
+        policy.save_pretrained(tmp)
+        return upload_checkpoint(tmp, repo_id, **kwargs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m flower_train.model.hub", description="publish a FlowerPolicy checkpoint"
+    )
+    sub = p.add_subparsers(dest="cmd", required=True)
+    push = sub.add_parser("push", help="upload a save_pretrained folder (e.g. RUN/final) to a hub model repo")
+    push.add_argument("directory")
+    push.add_argument("repo_id", help="org/name")
+    push.add_argument("--private", action="store_true", help="create the repo private (an existing one is kept)")
+    push.add_argument("--revision", help="branch to commit to (default: the repo's main branch)")
+    push.add_argument("--message", help="commit message")
+    push.add_argument("--create-pr", action="store_true", help="open a pull request instead of committing")
+    args = p.parse_args(argv)
+    try:
+        info = upload_checkpoint(
+            args.directory,
+            args.repo_id,
+            private=True if args.private else None,
+            revision=args.revision,
+            commit_message=args.message,
+            create_pr=args.create_pr,
+        )
+    except ValueError as e:  # not a checkpoint, or offline (HubUnavailableError)
+        print(f"flower_train.model.hub: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # huggingface_hub's HTTP errors (no token, no access, no network) and kin
+        print(f"flower_train.model.hub: push to {args.repo_id!r} failed: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    print(getattr(info, "commit_url", info))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
