@@ -1,8 +1,10 @@
 """Soup build throughput against its floors, in one run (images per second, one 256x256 JPEG view).
 
     (a) bare TFDS read: iterate the twin and decode every image (TensorFlow's decoder)
-    (b) the per-image floor of the work: decode, Lanczos-resize to 224x224, JPEG-encode, one process,
-        with the very function the build calls per frame (``images.resize_encode``)
+    (b) the per-image floor of the work, a bare loop in one process: decode with the fastest decoder
+        installed (simplejpeg; Pillow without it), Lanczos-resize to 224x224 (Pillow), JPEG-encode
+        with the fastest encoder of the same quality (Pillow's: benchmarks/jpeg_codecs.py);
+        (b-pillow), once, the same loop all in Pillow (the floor before simplejpeg)
     (b2) (b) split over two processes at once: how far the machine itself scales to two busy cores
     (c) build_soup's build (both passes, shards, index, report) on a local Ray with 1 and 2 workers
 
@@ -14,8 +16,12 @@ both passes, shards, soup.json, statistics, report and plots.
 (b), (b2), (c1) and (c2) run back to back in each of ``--rounds`` rounds; a ratio is the median of its
 per-round ratios (the machine's load then hits both sides of each), seconds are medians.
 
+The twin's frames are photo-like (``--images photo``, the default: ~20 KB per 256x256 JPEG, like
+real Open X-Embodiment frames); ``--images gradient`` gives the demo's smooth ones.
+
 Targets: c1 >= 0.8 x b; c2 >= 1.8 x c1; peak worker RSS flat between the half-size and full-size
-twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 7 minutes on 2 cores)::
+twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 10 minutes on 2 cores; a
+quick check of the script: ``--episodes 40 --rounds 1``)::
 
     python benchmarks/build_throughput.py --episodes 720 --json benchmarks/out/build_throughput.json
 """
@@ -23,6 +29,7 @@ twin (c2 at both sizes). (c)/(a) is reported too. CPU example (about 7 minutes o
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import shutil
@@ -30,8 +37,11 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from PIL import Image
 
 MANIFEST = """\
 name: bench
@@ -72,12 +82,31 @@ def encoded_frames(path: str) -> list[bytes]:
     return [bytes(s["observation"]["image"]) for ep in tfds.as_numpy(ds) for s in ep["steps"]]
 
 
-def bare_loop(frames: list[bytes]) -> tuple[int, float]:
-    from flower_data.images import resize_encode
+def pillow_decode(data: bytes) -> Image.Image:
+    return Image.open(io.BytesIO(data)).convert("RGB")
 
+
+def fastest_decode() -> tuple[str, Callable[[bytes], Image.Image]]:
+    """(name, JPEG bytes -> RGB Pillow image) of the fastest decoder installed."""
+    try:
+        import simplejpeg
+    except ImportError:
+        return "pillow", pillow_decode
+
+    def decode(data: bytes) -> Image.Image:
+        px = simplejpeg.decode_jpeg(data, "RGBX")
+        return Image.frombytes("RGB", (px.shape[1], px.shape[0]), px, "raw", "RGBX")
+
+    return "simplejpeg", decode
+
+
+def bare_loop(frames: list[bytes], decode: Callable[[bytes], Image.Image] | None = None) -> tuple[int, float]:
+    """(b): decode, Lanczos to 224x224, quality-95 JPEG (4:2:0, the build's settings) per frame."""
+    decode = decode or fastest_decode()[1]
     t0 = time.perf_counter()
     for f in frames:
-        resize_encode(f, (224, 224), 95)
+        im = decode(f).resize((224, 224), Image.Resampling.LANCZOS)
+        im.save(io.BytesIO(), format="JPEG", quality=95, subsampling=2, optimize=False, progressive=False)
     return len(frames), time.perf_counter() - t0
 
 
@@ -172,18 +201,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=2, help="rounds of (b), (c1), (c2) (default 2; ratios: medians)")
     p.add_argument("--json", default="benchmarks/out/build_throughput.json", help="where to write the results")
     p.add_argument("--workdir", default=None, help="scratch folder (default: a temporary one, removed)")
+    p.add_argument("--images", choices=("photo", "gradient"), default="photo", help="twin images (default photo)")
     args = p.parse_args(argv)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     from flower_data import synth
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="build_bench_"))
-    results: dict[str, object] = {"episodes": args.episodes, "cpus": os.cpu_count()}
+    results: dict[str, object] = {"episodes": args.episodes, "cpus": os.cpu_count(), "image_style": args.images}
     try:
         sizes = {"half": max(1, args.episodes // 2), "full": args.episodes}
         paths = {}
         for label, n in sizes.items():
-            twin = synth.write("libero_10_no_noops", work / label, n, 0)
+            twin = synth.write("libero_10_no_noops", work / label, n, 0, images=args.images)
             man = work / f"{label}.yaml"
             man.write_text(MANIFEST.format(path=twin))
             paths[label] = (str(twin), man)
@@ -191,6 +221,10 @@ def main(argv: list[str] | None = None) -> int:
         n_a, t_a = bare_tfds(twin_full)
         frames = encoded_frames(twin_full)
         n = len(frames)
+        decoder = fastest_decode()[0]
+        kb = sum(len(f) for f in frames) / n / 1000
+        print(f"{n} frames, {args.images} images, {kb:.1f} KB per 256x256 JPEG; floor decoder: {decoder}", flush=True)
+        _, t_bp = bare_loop(frames, pillow_decode)
         # Each round runs (b), (c1) and (c2) back to back, so a change in the machine's load hits a
         # round's three alike; every ratio is the median of its per-round ratios.
         rounds: list[dict[str, Any]] = []
@@ -216,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         rate = {
             "a_bare_tfds": n_a / t_a,
             "b_decode_resize_encode": n / t_b,
+            "b_pillow_all_pillow_floor": n / t_bp,
             "b2_same_in_2_processes": n / t_b2,
             "c1_build_1_worker": n / t_c1,
             "c2_build_2_workers": n / t_c2,
@@ -227,15 +262,18 @@ def main(argv: list[str] | None = None) -> int:
             "b2/b": [x["b"] / x["b2"] for x in rounds],
         }
         results.update(
+            floor_decoder=decoder,
+            jpeg_kb=kb,
             images=n,
             images_half=n_half,
             rounds=args.rounds,
-            seconds={"a": t_a, "b": t_b, "b2": t_b2, "c1": t_c1, "c2": t_c2, "c2_half": t_c2h},
+            seconds={"a": t_a, "b": t_b, "b_pillow": t_bp, "b2": t_b2, "c1": t_c1, "c2": t_c2, "c2_half": t_c2h},
             images_per_s=rate,
             ratios={
                 "c1/b (target >= 0.8)": med(per_round["c1/b"]),
                 "c2/c1 (target >= 1.8)": med(per_round["c2/c1"]),
                 "b2/b (the machine's 2-process scaling)": med(per_round["b2/b"]),
+                "c1/b_pillow (the floor before)": t_bp / t_c1,
                 "c1/a": rate["c1_build_1_worker"] / rate["a_bare_tfds"],
                 "c2/a": rate["c2_build_2_workers"] / rate["a_bare_tfds"],
             },

@@ -1,9 +1,11 @@
 """Loader throughput: our streaming loader against a bare JPEG loop and an OpenVLA-style tf.data RLDS pipeline.
 
-All on the same data and cores, in one run: a bridge_dataset twin (RLDS, 256x256 JPEG) and the
-soup the build job (pipelines/build_soup.py) makes from it (224x224 JPEG shards).
+All on the same data and cores, in one run: a bridge_dataset twin (RLDS, 256x256 JPEG; ``--images
+photo``, the default, gives camera-like frames of ~20 KB, ``gradient`` the demo's smooth ones) and
+the soup the build job (pipelines/build_soup.py) makes from it (224x224 JPEG shards, ~15 KB each).
 
-(a) bare loop: read every shard's tar members and decode each primary JPEG (Pillow) — the floor;
+(a) bare loop: read every shard's tar members and decode each primary JPEG with the fastest decoder
+    installed (simplejpeg; Pillow without it) — the floor; (a-pillow) the same loop with Pillow;
 (b) make_loader with 1 and 2 workers, augmentation off and on (batch 32, eval vs train);
 (c) tf.data over the RLDS twin as OpenVLA does it: read episodes, 20-step action chunks,
     decode + Lanczos-resize to 224, normalise actions with q01/q99, batch 32, AUTOTUNE.
@@ -13,7 +15,8 @@ Besides samples/s, every pipeline's CPU time per sample (all its processes and t
 reported: on a shared machine it says what a pipeline costs independently of what else runs.
 Then the resident memory (main + workers) of (b, 2 workers) after each of five passes.
 
-Targets: (b, aug off, 1 worker) >= 0.85 x (a); (b, 2 workers) >= 3 x (c); memory within 10 %.
+Targets: (b, aug off, 1 worker) >= 0.85 x (a); (b, 2 workers, aug off) >= 5 x (c) in samples/s
+and >= 5 x less CPU per sample; memory within 10 %.
 
 ``--verify-cost`` instead measures what integrity checking costs (``verify=True``: every shard
 hashed against soup.json on first open, every sample's values checked) against ``verify=False``,
@@ -27,6 +30,7 @@ machine's load hardly moves: hashing (``reader.verify_file``) and the value chec
 CPU example (about 3 minutes on 2 cores)::
 
     python benchmarks/loader_throughput.py --episodes 80 --out benchmarks/out/loader
+    python benchmarks/loader_throughput.py --episodes 20 --rounds 1 --passes 2 --out /tmp/loader  # a quick check
     python benchmarks/loader_throughput.py --episodes 80 --out benchmarks/out/loader --verify-cost
 """
 
@@ -67,14 +71,15 @@ datasets:
 BATCH = 32
 
 
-def prepare(out: Path, episodes: int) -> tuple[Path, Path]:
-    """The RLDS twin and the soup built from it (reused when already there)."""
-    twins, soup = out / "twins", out / "soup"
+def prepare(out: Path, episodes: int, images: str = "photo") -> tuple[Path, Path]:
+    """The RLDS twin and the soup built from it (reused when already there, per image style)."""
+    twins, soup = out / f"twins-{images}", out / f"soup-{images}"
     rlds = twins / "bridge_dataset" / "1.0.0"
     if not rlds.exists():
         # A child process: writing RLDS imports TensorFlow, whose memory would otherwise sit in this
         # process and in the loader's resident-memory figure.
         synth = [sys.executable, "-m", "flower_data.synth", "--out", str(twins), "--episodes", str(episodes)]
+        synth += ["--images", images]
         subprocess.run([*synth, "--only", "bridge_dataset"], check=True, stdout=subprocess.DEVNULL)
     if not (soup / "soup.json").exists():
         (out / "manifest.yaml").write_text(MANIFEST)
@@ -96,20 +101,36 @@ def prepare(out: Path, episodes: int) -> tuple[Path, Path]:
     return rlds, soup / "soup.json"
 
 
-def bare_loop(soup_json: Path) -> tuple[dict[str, float], int]:
+def fastest_decoder() -> tuple[str, Any]:
+    """(name, bytes -> uint8 [h, w, 3]) of the fastest JPEG decoder installed (benchmarks/jpeg_codecs.py)."""
+    try:
+        import simplejpeg
+    except ImportError:
+        return "pillow", pillow_decode
+    return "simplejpeg", lambda data: simplejpeg.decode_jpeg(data, "RGB")
+
+
+def pillow_decode(data: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+def bare_loop(soup_json: Path, decode: Any = None) -> tuple[dict[str, float], int]:
+    """Read the tars (``tarfile``) and decode every primary JPEG, one process (``decode``: the fastest)."""
     from flower_data.soup import load_soup
 
+    decode = decode or fastest_decoder()[1]
     index = load_soup(soup_json)
-    n, t0, c0 = 0, time.perf_counter(), time.process_time()
+    n, nbytes, t0, c0 = 0, 0, time.perf_counter(), time.process_time()
     for url in index.shard_urls("bridge_dataset"):
         with tarfile.open(url, mode="r|") as tf:
             for info in tf:
                 f = tf.extractfile(info)
                 data = f.read() if f else b""
                 if info.name.endswith(".primary.jpg"):
-                    np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
-                    n += 1
-    return {"samples_per_s": n / (time.perf_counter() - t0), "cpu_us": 1e6 * (time.process_time() - c0) / n}, n
+                    decode(data)
+                    n, nbytes = n + 1, nbytes + len(data)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"samples_per_s": n / wall, "cpu_us": 1e6 * cpu / n, "jpeg_kb": nbytes / n / 1000}, n
 
 
 def rss_tree(pid: int) -> int:
@@ -312,9 +333,18 @@ def tfdata(rlds: Path, soup_json: Path, samples: int) -> dict[str, float]:
     }
 
 
-PIPELINES = ("bare_loop", "ours_w1_noaug", "ours_w1_aug", "ours_w2_noaug", "ours_w2_aug", "tfdata_openvla")
+PIPELINES = (
+    "bare_loop",
+    "bare_loop_pillow",
+    "ours_w1_noaug",
+    "ours_w1_aug",
+    "ours_w2_noaug",
+    "ours_w2_aug",
+    "tfdata_openvla",
+)
 RATIOS = {  # name: (numerator, denominator, factor on the denominator); samples/s
     "ours_w1_noaug / bare": ("ours_w1_noaug", "bare_loop", 1),
+    "ours_w1_noaug / bare_pillow": ("ours_w1_noaug", "bare_loop_pillow", 1),
     "ours_w2_noaug / (2 x bare)": ("ours_w2_noaug", "bare_loop", 2),
     "ours_w2_noaug / tfdata": ("ours_w2_noaug", "tfdata_openvla", 1),
     "ours_w2_aug / tfdata": ("ours_w2_aug", "tfdata_openvla", 1),
@@ -323,7 +353,10 @@ RATIOS = {  # name: (numerator, denominator, factor on the denominator); samples
 
 def one_round(rlds: Path, soup_json: Path, total: int) -> dict[str, dict[str, float]]:
     """Every pipeline once, back to back (so a change in the machine's load hits all of them alike)."""
-    r: dict[str, dict[str, float]] = {"bare_loop": bare_loop(soup_json)[0]}
+    r: dict[str, dict[str, float]] = {
+        "bare_loop": bare_loop(soup_json)[0],
+        "bare_loop_pillow": bare_loop(soup_json, pillow_decode)[0],
+    }
     for w in (1, 2):
         for train in (False, True):
             m = ours(soup_json, w, train, total)
@@ -345,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="benchmarks/out/loader", help="work folder; results.json goes here")
     ap.add_argument("--passes", type=int, default=5, help="passes for the memory check (default 5)")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of all pipelines; medians are reported (default 3)")
+    ap.add_argument("--images", choices=("photo", "gradient"), default="photo", help="twin images (default photo)")
     ap.add_argument("--verify-cost", action="store_true", help="only verify=True vs verify=False (verify.json)")
     ap.add_argument("--verify-run", nargs=4, help=argparse.SUPPRESS)
     ap.add_argument("--tfdata-only", nargs=3, metavar=("RLDS", "SOUP", "SAMPLES"), help=argparse.SUPPRESS)
@@ -359,8 +393,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rlds, soup_json = prepare(out, args.episodes)
-    total = bare_loop(soup_json)[1]
+    rlds, soup_json = prepare(out, args.episodes, args.images)
+    first, total = bare_loop(soup_json)
+    decoder = fastest_decoder()[0]
+    print(f"{total} samples, {args.images} images, {first['jpeg_kb']:.1f} KB per 224x224 JPEG; bare loop: {decoder}")
     if args.verify_cost:
         res_v = verify_cost(soup_json, total, args.rounds)
         (out / "verify.json").write_text(json.dumps(res_v, indent=2) + "\n")
@@ -369,6 +405,7 @@ def main(argv: list[str] | None = None) -> int:
     rounds = [one_round(rlds, soup_json, total) for _ in range(args.rounds)]
     med = {p: {k: float(np.median([r[p][k] for r in rounds])) for k in ("samples_per_s", "cpu_us")} for p in PIPELINES}
     res: dict[str, Any] = {"cores": os.cpu_count(), "samples": total, "batch_size": BATCH, "rounds": rounds}
+    res.update(images=args.images, jpeg_kb=first["jpeg_kb"], bare_loop_decoder=decoder)
     res.update({p: med[p]["samples_per_s"] for p in PIPELINES})
     res["cpu_us_per_sample"] = {p: med[p]["cpu_us"] for p in PIPELINES}
     # Ratios per round (pipelines measured minutes apart would see different loads), then the median.
@@ -378,7 +415,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     res["cpu_ratios"] = {  # CPU time per sample: what the pipelines cost, whatever else runs on the machine
         "bare / ours_w1_noaug (incl. main process)": med["bare_loop"]["cpu_us"] / med["ours_w1_noaug"]["cpu_us"],
-        "tfdata / ours_w2_noaug (incl. main process)": med["tfdata_openvla"]["cpu_us"] / med["ours_w2_noaug"]["cpu_us"],
+        "tfdata / ours_w2_noaug (incl. main process; target >= 5)": med["tfdata_openvla"]["cpu_us"]
+        / med["ours_w2_noaug"]["cpu_us"],
     }
     mem = ours(soup_json, 2, False, total, passes=args.passes)
     res["rss_mb_per_pass"] = [round(r / 2**20, 1) for r in mem["rss_bytes"]]

@@ -24,17 +24,79 @@ numpy array and back, and gives the same bytes (the build uses it; so does the t
 
 ``encode_jpeg`` uses fixed settings (baseline, 4:2:0 chroma subsampling, no optimisation, no
 EXIF/ICC), so the same pixels give the same bytes with the same Pillow/libjpeg build.
+
+Which library
+-------------
+JPEG decoding goes through simplejpeg (libjpeg-turbo's TurboJPEG API, bundled in its wheel) when it
+is installed: 1.6-2x as fast as Pillow for 224-256 px camera-like frames (benchmarks/jpeg_codecs.py,
+which also measures PyTurboJPEG and OpenCV). It gives exactly Pillow's pixels: both are
+libjpeg-turbo with the accurate integer IDCT and fancy upsampling, and a draft decode asks
+simplejpeg for Pillow's scale (tests/test_jpeg_codecs.py compares them). :func:`jpeg_rgbx` takes only plain YCbCr or grey JPEGs;
+anything else (PNG, CMYK, an image over Pillow's decompression-bomb limit) and anything simplejpeg
+refuses goes to Pillow, which therefore decides alone what is corrupt, as before. Without
+simplejpeg everything goes to Pillow.
+
+Encoding stays Pillow's: simplejpeg's encoder (TurboJPEG's ``tjCompress2``) uses the fast integer
+DCT below quality 96 and offers no switch, which changes the bytes and costs ~0.1 dB, for a few
+percent of speed (benchmarks/jpeg_codecs.py); the shards stay byte-identical to earlier builds.
 """
 
 from __future__ import annotations
 
 import io
 import warnings
+from types import ModuleType
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+_simplejpeg: ModuleType | None
+try:
+    import simplejpeg
+
+    _simplejpeg = simplejpeg
+except ImportError:  # optional speed-up: Pillow decodes everything without it
+    _simplejpeg = None
+
 DEFAULT_QUALITY = 95
+_SOI = b"\xff\xd8"
+_FAST_COLOURSPACES = ("YCbCr", "Gray")
+
+
+def jpeg_decoder() -> str:
+    """The library that decodes plain JPEGs here: ``"simplejpeg"`` or ``"pillow"``."""
+    return "pillow" if _simplejpeg is None else "simplejpeg"
+
+
+def draft_scale(width: int, height: int, target_wh: tuple[int, int]) -> int:
+    """The IDCT scale (1, 2, 4 or 8) of Pillow's ``draft(None, target_wh)`` for a ``width`` x ``height`` JPEG."""
+    scale = min(width // target_wh[0], height // target_wh[1])
+    return next((s for s in (8, 4, 2) if scale >= s), 1)
+
+
+def jpeg_rgbx(data: bytes | bytearray | memoryview, draft_wh: tuple[int, int] | None = None) -> np.ndarray | None:
+    """uint8 ``[H, W, 4]`` RGBX pixels of a JPEG decoded by simplejpeg, the same as Pillow's (the
+    4th byte 255), or None where Pillow has to decode it (module docstring, Which library).
+    ``draft_wh`` = (w, h) decodes at the scale Pillow's ``draft(None, draft_wh)`` would choose."""
+    sj = _simplejpeg
+    if sj is None or bytes(data[:2]) != _SOI:
+        return None
+    try:
+        h, w, colourspace, _ = sj.decode_jpeg_header(data)
+        if colourspace not in _FAST_COLOURSPACES or h * w > (Image.MAX_IMAGE_PIXELS or h * w):
+            return None
+        scale = 1 if draft_wh is None else draft_scale(w, h, draft_wh)
+        oh, ow = -(-h // scale), -(-w // scale)
+        px = sj.decode_jpeg(data, "RGBX", min_height=oh if scale > 1 else 0, min_width=ow if scale > 1 else 0)
+    except ValueError:  # damaged, or a warning strict mode refuses: Pillow decides
+        return None
+    return px if px.shape == (oh, ow, 4) else None
+
+
+def rgbx_image(px: np.ndarray) -> Image.Image:
+    """An RGB Pillow image of the ``[H, W, 4]`` RGBX array: one plain copy, as Pillow keeps RGB as
+    RGBX (``frombuffer`` would map the array without a copy, but as mode RGBX)."""
+    return Image.frombytes("RGB", (px.shape[1], px.shape[0]), px, "raw", "RGBX")
 
 
 class ImageDecodeError(ValueError):
@@ -64,12 +126,17 @@ def _open(frame: bytes | bytearray | memoryview | np.ndarray, target_wh: tuple[i
     data = bytes(frame)
     if not data:
         raise ImageDecodeError("empty image bytes")
+    # Draft only as far as keeps twice the target size (module docstring, JPEG draft mode).
+    draft_wh = None if target_wh is None else (2 * target_wh[0], 2 * target_wh[1])
+    px = jpeg_rgbx(data, draft_wh)
+    if px is not None:
+        return rgbx_image(px)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             im = Image.open(io.BytesIO(data))
-            if target_wh is not None and im.format == "JPEG":
-                im.draft(None, (2 * target_wh[0], 2 * target_wh[1]))
+            if draft_wh is not None and im.format == "JPEG":
+                im.draft(None, draft_wh)
             im.load()  # decode now, so corrupt or truncated data fails here and not later
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombWarning) as e:
         raise ImageDecodeError(f"cannot decode image ({len(data)} bytes, starts {data[:4].hex()}): {e}") from e

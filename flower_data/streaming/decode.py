@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from flower_data.images import jpeg_rgbx, rgbx_image
 from flower_data.shards import ShardFormatError, ShardSample, decode_sample
 from flower_data.skip_reasons import SkipReason
 
@@ -165,31 +166,47 @@ def row_fault(batch: Mapping[str, Any], j: int, table: BoundTable, *, where: str
 # --- pixels ---------------------------------------------------------------------------------------
 
 
-def decode_jpeg(data: bytes, size: tuple[int, int], *, where: str) -> Image.Image:
-    """An RGB image of exactly ``size`` (h, w); SampleError otherwise."""
-    try:
-        img: Image.Image = Image.open(io.BytesIO(data))
-        img.load()
-        if img.mode != "RGB":
-            img = img.convert("RGB")
-    except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError... on damaged data
-        raise SampleError(SkipReason.BAD_JPEG, f"{where}: JPEG does not decode ({e})") from e
-    if (img.height, img.width) != tuple(size):
+def decode_rgbx(data: bytes, size: tuple[int, int], *, where: str) -> np.ndarray:
+    """uint8 RGBX pixels ``[h, w, 4]`` of a JPEG of exactly ``size`` (h, w); SampleError otherwise.
+
+    simplejpeg decodes it where it can (:func:`flower_data.images.jpeg_rgbx`: Pillow's pixels,
+    1.6-2x as fast), Pillow otherwise, and Pillow alone decides that a JPEG is damaged."""
+    px = jpeg_rgbx(data)
+    if px is None:
+        try:
+            img: Image.Image = Image.open(io.BytesIO(data))
+            img.load()
+            if img.mode != "RGB":
+                img = img.convert("RGB")
+        except Exception as e:  # Pillow raises OSError, SyntaxError, ValueError... on damaged data
+            raise SampleError(SkipReason.BAD_JPEG, f"{where}: JPEG does not decode ({e})") from e
+        px = np.frombuffer(img.tobytes("raw", "RGBX"), dtype=np.uint8).reshape(img.height, img.width, 4)
+    if px.shape[:2] != tuple(size):
         raise SampleError(
-            SkipReason.WRONG_SHAPE, f"{where}: image is {img.height}x{img.width}, soup index says {size[0]}x{size[1]}"
+            SkipReason.WRONG_SHAPE,
+            f"{where}: image is {px.shape[0]}x{px.shape[1]}, soup index says {size[0]}x{size[1]}",
         )
-    return img
+    return px
 
 
-def to_chw(img: Image.Image, out: np.ndarray) -> None:
-    """Write an RGB image into ``out`` (uint8 [3, h, w]).
+def decode_jpeg(data: bytes, size: tuple[int, int], *, where: str) -> Image.Image:
+    """An RGB image of exactly ``size`` (h, w); SampleError otherwise (:func:`decode_rgbx`, as a
+    Pillow image over the same pixels, for :func:`~flower_data.streaming.augment.augment`)."""
+    return rgbx_image(decode_rgbx(data, size, where=where))
+
+
+def to_chw(img: Image.Image | np.ndarray, out: np.ndarray) -> None:
+    """Write an RGB image, or the RGBX array :func:`decode_rgbx` gives, into ``out`` (uint8 [3, h, w]).
 
     Pillow keeps RGB as 4-byte RGBX pixels: exporting them as they are is a plain copy (RGB export
     packs every pixel), and as little-endian 32-bit words the channels are the low three bytes, so
     three shift-and-truncate copies make the planes, cheaper than ``np.asarray(img)`` and a strided
-    transpose."""
+    transpose. An RGBX array is such words already (no export)."""
     h, w = out.shape[1:]
-    px = np.frombuffer(img.tobytes("raw", "RGBX"), dtype="<u4").reshape(h, w)
+    if isinstance(img, np.ndarray):
+        px = np.ascontiguousarray(img).view("<u4").reshape(h, w)
+    else:
+        px = np.frombuffer(img.tobytes("raw", "RGBX"), dtype="<u4").reshape(h, w)
     out[0] = px  # assignment to uint8 keeps the low byte
     out[1] = px >> 8
     out[2] = px >> 16

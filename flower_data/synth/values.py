@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from flower_data.synth import photo as _photo
 from flower_data.synth.specs import INSTRUCTIONS as _INSTRUCTIONS
 from flower_data.synth.specs import RLDS_SPECS
 
@@ -24,7 +25,11 @@ FRANKA_HOME = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 
 def frames(length: int, h: int, w: int, *, episode: int, view: int) -> np.ndarray:
     """uint8 [T, h, w, 3]: a colour gradient with a square that moves with the step, so contact
-    sheets show motion and JPEG round trips see real edges."""
+    sheets show motion and JPEG round trips see real edges; camera-like frames instead inside
+    :func:`flower_data.synth.photo.photo_images` (``--images photo``)."""
+    photo_seed = _photo.active_seed()
+    if photo_seed is not None:
+        return _photo.frames(length, h, w, episode=episode, view=view, seed=photo_seed)
     yy = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None]
     xx = np.linspace(0.0, 1.0, w, dtype=np.float32)[None, :]
     phase = 0.7 * view + 0.37 * episode
