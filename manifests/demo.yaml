@@ -1,10 +1,18 @@
 # The demo soup: the same eight datasets as flower_soup.yaml, pointing at the synthetic twins
 # that `python -m flower_data.synth --out data/demo` writes (make demo does it). Same weights,
 # transforms, rates and action spaces; only the paths differ (DATA_ROOT, default data/demo).
+# A ninth shows a new embodiment added without code: a LeRobot v3.0 dataset of an SO-100-like
+# 6-joint arm on an action space declared here (docs/adding_an_embodiment.md walks through it).
 name: demo
 chunk_length: 20
 image_size: [224, 224]
 seed: 0
+action_spaces:
+  joint_pos_6:
+    dim: 6
+    gripper: [5]
+    kind: absolute
+    dim_names: [shoulder_pan, shoulder_lift, elbow_flex, wrist_flex, wrist_roll, gripper]
 datasets:
   - name: bridge_dataset
     weight: 28.62
@@ -94,3 +102,14 @@ datasets:
     images: {primary: image_top}
     proprio: joint_state
     language: language_instruction
+
+  - name: so100_pickplace
+    weight: 3.0
+    source: {format: lerobot, path: "${DATA_ROOT:-data/demo}/so100_pickplace"}
+    robot_type: SO-100
+    action_space: joint_pos_6
+    control_hz: 30
+    images: {primary: observation.images.front, wrist: observation.images.wrist}
+    proprio: observation.state
+    language: task
+    action: action

@@ -182,9 +182,13 @@ def test_flower_soup_is_the_papers():
     # 74% delta-EEF, 26% joint: the paper's soup composition.
     assert sum(d.share for d in m.datasets if d.action_space == "eef_delta") == pytest.approx(0.7387, abs=1e-3)
     demo = load_manifest(MANIFESTS[0].parent / "demo.yaml", env={})
-    assert [(d.name, d.weight, d.standardize) for d in demo.datasets] == [
-        (d.name, d.weight, d.standardize) for d in m.datasets
-    ]
+    # The demo is the paper's soup on the twins, plus one new embodiment: a LeRobot dataset on an
+    # action space the demo manifest declares.
+    paper = [d for d in demo.datasets if d.source.format != "lerobot"]
+    assert [(d.name, d.weight, d.standardize) for d in paper] == [(d.name, d.weight, d.standardize) for d in m.datasets]
+    extra = [d for d in demo.datasets if d.source.format == "lerobot"]
+    assert [(d.name, d.action_space, d.standardize) for d in extra] == [("so100_pickplace", "joint_pos_6", None)]
+    assert demo.action_spaces["joint_pos_6"].gripper == (5,) and "joint_pos_6" not in m.action_spaces
 
 
 def test_check_command(tmp_path, capsys):

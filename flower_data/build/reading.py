@@ -4,6 +4,10 @@ Sources are opened once per worker process and dataset (``task_source``): Ray re
 many tasks, so a TFDS builder, its parse spec and TensorFlow itself are set up once, not per task.
 Both passes use the same source, with the reader's own frame check off (``_NO_VERIFY``): the
 statistics pass reads no frames, and the write pass's full decode is the check (``frames``).
+
+A source on object storage (``s3://...``) is opened by each worker from its location string alone:
+the filesystem clients are made in the worker's process, with the credentials of its own
+environment (``flower_data.fs``); no client, handle or secret travels with a task.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from flower_data.manifest import DatasetEntry
 from flower_data.sources import READERS, Source, open_source
 
 #: Source options that turn a reader's own frame check off, by format.
-_NO_VERIFY: dict[str, dict[str, Any]] = {"rlds": {"verify_images": False}}
+_NO_VERIFY: dict[str, dict[str, Any]] = {"rlds": {"verify_images": False}, "lerobot": {"verify_images": False}}
 #: Sources opened by this process: (reader class, dataset, format, path, split, options) -> Source.
 _SOURCES: dict[tuple[Any, ...], Source] = {}
 _MAX_SOURCES = 16

@@ -6,7 +6,7 @@
         .read(slice)  RawEpisode | Skip, in stored order, episode indices global within the split
 
 Formats are registered by name in ``READERS`` (a plain dict literal, no import side effects).
-Heavy libraries (TensorFlow, h5py, zarr) are imported inside the reader that needs them, so a
+Heavy libraries (TensorFlow, h5py, zarr, PyAV) are imported inside the reader that needs them, so a
 user who only streams shards never imports TensorFlow.
 """
 
@@ -68,10 +68,17 @@ def _open_libero_hdf5(dataset: str, path: str, split: str, options: Mapping[str,
     return LiberoHdf5Source(dataset, path, split, options)
 
 
+def _open_lerobot(dataset: str, path: str, split: str, options: Mapping[str, Any]) -> Source:
+    from flower_data.sources.lerobot import LeRobotSource
+
+    return LeRobotSource(dataset, path, split, options)
+
+
 READERS: dict[str, Opener] = {
     "rlds": _open_rlds,
     "zarr": _open_zarr,
     "libero_hdf5": _open_libero_hdf5,
+    "lerobot": _open_lerobot,
 }
 
 

@@ -2,7 +2,7 @@
 
     generate(dataset, episodes, seed) ──► list[TwinEpisode]   the exact values, in memory
     write(dataset, out, episodes, seed) ──► Path              one twin on disk
-    write_all(out, episodes, seed) ──► {dataset: Path}        all nine (eight soup datasets + raw LIBERO)
+    write_all(out, episodes, seed) ──► {dataset: Path}        all ten (the soup's eight, raw LIBERO, LeRobot)
 
 Layouts (feature keys, dtypes, image sizes and encodings follow the real releases' ``features.json``;
 the formats are described in docs/datasets.md):
@@ -16,13 +16,16 @@ the formats are described in docs/datasets.md):
   ``meta/episode_ends``, ``meta/language``.
 * ``<out>/libero_hdf5/<task>_demo.hdf5``: ``data/demo_N/{obs/..., actions, rewards, dones}`` and
   the ``problem_info`` JSON attribute of ``data``.
+* ``<out>/so100_pickplace/``: a LeRobot v3.0 dataset (``meta/``, ``data/`` parquet, ``videos/`` H.264
+  mp4), several episodes per file (``flower_data.synth.lerobot``).
 
 Determinism: every dataset draws from ``numpy.random.default_rng([seed, <dataset number>])``, so
-a twin depends only on (dataset, episodes, seed); TFRecord, zarr chunk and HDF5 bytes repeat.
+a twin depends only on (dataset, episodes, seed); TFRecord, zarr chunk, HDF5, parquet and mp4 bytes repeat.
 
 CPU example::
 
     python -m flower_data.synth --out data/demo --episodes 6 --seed 0
+    python -m flower_data.synth --out data/bench --only bridge_dataset --episodes 80 --images photo
 """
 
 from __future__ import annotations
@@ -43,12 +46,16 @@ from typing import Any
 import numpy as np
 
 from flower_data.sources.checks import StepSpec
+from flower_data.synth.lerobot import LEROBOT, lerobot_episode, write_lerobot
+from flower_data.synth.photo import IMAGE_STYLES, photo_images
 from flower_data.synth.specs import RLDS_SPECS, RldsSpec
 from flower_data.synth.values import kitchen_episode, libero_hdf5_episode, rlds_episode
 
 __all__ = [
     "DATASETS",
+    "IMAGE_STYLES",
     "KITCHEN",
+    "LEROBOT",
     "LIBERO_HDF5",
     "LIBERO_HDF5_TASK",
     "RLDS_SPECS",
@@ -61,6 +68,7 @@ __all__ = [
     "write",
     "write_all",
     "write_kitchen",
+    "write_lerobot",
     "write_libero_hdf5",
     "write_rlds",
 ]
@@ -69,7 +77,7 @@ KITCHEN = "real_kitchen_lang"
 LIBERO_HDF5 = "libero_hdf5"
 LIBERO_HDF5_TASK = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"
 #: Every twin, in the order ``write_all`` writes them; the number is the dataset's rng stream.
-DATASETS: tuple[str, ...] = (*RLDS_SPECS, KITCHEN, LIBERO_HDF5)
+DATASETS: tuple[str, ...] = (*RLDS_SPECS, KITCHEN, LIBERO_HDF5, LEROBOT)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -100,8 +108,19 @@ def episode_lengths(rng: np.random.Generator, episodes: int) -> list[int]:
     return lengths
 
 
-def generate(dataset: str, episodes: int = 6, seed: int = 0) -> list[TwinEpisode]:
-    """The episodes of ``dataset``'s twin, in stored order, deterministic for ``seed``."""
+def generate(dataset: str, episodes: int = 6, seed: int = 0, *, images: str = "gradient") -> list[TwinEpisode]:
+    """The episodes of ``dataset``'s twin, in stored order, deterministic for ``seed``. ``images``
+    is one of ``IMAGE_STYLES``: ``"gradient"`` (the default, the demo's) or ``"photo"``, camera-like
+    frames of about 20 KB as JPEG (:mod:`flower_data.synth.photo`) with the same non-image values."""
+    if images not in IMAGE_STYLES:
+        raise ValueError(f"synth: unknown image style {images!r}; known: {list(IMAGE_STYLES)}")
+    if images == "photo" and dataset in DATASETS:
+        with photo_images([seed, DATASETS.index(dataset)]):
+            return _generate(dataset, episodes, seed)
+    return _generate(dataset, episodes, seed)
+
+
+def _generate(dataset: str, episodes: int, seed: int) -> list[TwinEpisode]:
     if dataset not in DATASETS:
         raise ValueError(f"synth: unknown dataset {dataset!r}; known: {list(DATASETS)}")
     if episodes < 1:
@@ -112,6 +131,9 @@ def generate(dataset: str, episodes: int = 6, seed: int = 0) -> list[TwinEpisode
     for i, length in enumerate(lengths):
         if dataset == KITCHEN:
             steps, meta = kitchen_episode(rng, i, length)
+            key = f"episode_{i:06d}"
+        elif dataset == LEROBOT:
+            steps, meta = lerobot_episode(rng, i, length, first_index=sum(lengths[:i]))
             key = f"episode_{i:06d}"
         elif dataset == LIBERO_HDF5:
             steps, meta = libero_hdf5_episode(rng, i, length)
@@ -304,23 +326,25 @@ def write_libero_hdf5(out: Path, episodes: list[TwinEpisode], task: str = LIBERO
     return final
 
 
-def write(dataset: str, out: str | Path, episodes: int = 6, seed: int = 0) -> Path:
+def write(dataset: str, out: str | Path, episodes: int = 6, seed: int = 0, *, images: str = "gradient") -> Path:
     """Write one twin under ``out``; returns the path a manifest's ``source.path`` points at."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    eps = generate(dataset, episodes, seed)
+    eps = generate(dataset, episodes, seed, images=images)
     if dataset == KITCHEN:
         return write_kitchen(out, eps)
     if dataset == LIBERO_HDF5:
         return write_libero_hdf5(out, eps)
+    if dataset == LEROBOT:
+        return write_lerobot(out, [ep.steps for ep in eps])
     return write_rlds(out, RLDS_SPECS[dataset], eps)
 
 
-def write_all(out: str | Path, episodes: int = 6, seed: int = 0) -> dict[str, Path]:
+def write_all(out: str | Path, episodes: int = 6, seed: int = 0, *, images: str = "gradient") -> dict[str, Path]:
     """Write every twin under ``out``; returns ``{dataset: path}`` in ``DATASETS`` order."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        return {name: write(name, out, episodes, seed) for name in DATASETS}
+        return {name: write(name, out, episodes, seed, images=images) for name in DATASETS}
 
 
 def main(argv: list[str] | None = None, *, echo: Callable[[str], None] = print) -> int:
@@ -329,11 +353,17 @@ def main(argv: list[str] | None = None, *, echo: Callable[[str], None] = print) 
     parser.add_argument("--episodes", type=int, default=6, help="episodes per dataset (default 6)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--only", nargs="+", choices=DATASETS, help="write only these twins")
+    parser.add_argument(
+        "--images",
+        choices=IMAGE_STYLES,
+        default="gradient",
+        help="gradient (default, the demo's) or photo: camera-like frames, ~20 KB as 256x256 JPEG (benchmarks)",
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     names = args.only or list(DATASETS)
     for name in names:
-        path = write(name, args.out, args.episodes, args.seed)
+        path = write(name, args.out, args.episodes, args.seed, images=args.images)
         echo(f"{name:24s} {path}")
     return 0
