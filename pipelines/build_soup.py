@@ -66,7 +66,33 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--cpus-per-task", type=float, default=1.0, help="CPUs reserved per task (default 1)")
     p.add_argument("--memory-per-task", type=int, default=0, help="MiB of memory reserved per task (default: none)")
     p.add_argument("--max-retries", type=int, default=3, help="retries of a task whose worker died (default 3)")
+    p.add_argument(
+        "--task-resource",
+        action="append",
+        default=[],
+        metavar="NAME=AMOUNT",
+        help="a custom Ray resource each task asks for (repeatable), e.g. flower_build=1 to run tasks only "
+        "on the nodes started with --resources '{\"flower_build\": N}'",
+    )
     return p.parse_args(argv)
+
+
+def task_resources(specs: list[str]) -> dict[str, float]:
+    """``--task-resource NAME=AMOUNT`` options as Ray's ``resources`` option (``ValueError`` if malformed)."""
+    out: dict[str, float] = {}
+    for spec in specs:
+        name, sep, amount = spec.partition("=")
+        try:
+            value = float(amount)
+        except ValueError:
+            value = -1.0
+        if not sep or not name or name in ("CPU", "GPU", "memory") or value <= 0:
+            raise RayResourceError(
+                f"--task-resource {spec!r}: expected NAME=AMOUNT with a custom resource name and an amount > 0 "
+                "(CPUs and memory have their own options)"
+            )
+        out[name] = value
+    return out
 
 
 def check_ray_args(args: argparse.Namespace) -> None:
@@ -75,6 +101,7 @@ def check_ray_args(args: argparse.Namespace) -> None:
         raise RayResourceError(f"--cpus-per-task must be > 0, got {args.cpus_per_task:g}")
     if args.memory_per_task < 0:
         raise RayResourceError(f"--memory-per-task must be >= 0, got {args.memory_per_task}")
+    task_resources(args.task_resource)
     if resolve_address(args.address) == "local" and args.num_cpus is not None:
         if args.num_cpus < 1:
             raise RayResourceError(
@@ -176,11 +203,13 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
 
             started = True
             init_ray(args.address, num_cpus=args.num_cpus)
-            check_resources(args.cpus_per_task, args.memory_per_task << 20)
+            resources = task_resources(args.task_resource)
+            check_resources(args.cpus_per_task, args.memory_per_task << 20, resources)
             executor = RayExecutor(
                 cpus_per_task=args.cpus_per_task,
                 memory_per_task=args.memory_per_task << 20,
                 max_retries=args.max_retries,
+                resources=resources,
             )
         result = run_build(manifest, options, executor)
     except Exception as e:

@@ -29,8 +29,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -85,14 +85,29 @@ def init_ray(address: str | None, *, num_cpus: int | None = None, log: Callable[
     return where
 
 
-def check_resources(cpus_per_task: float, memory_per_task: int = 0) -> None:
-    """Fail unless some alive node of the connected Ray has ``cpus_per_task`` CPUs and
-    ``memory_per_task`` bytes of memory: Ray would queue a task that fits no node forever."""
+def check_resources(
+    cpus_per_task: float, memory_per_task: int = 0, resources: Mapping[str, float] | None = None
+) -> None:
+    """Fail unless some alive node of the connected Ray has ``cpus_per_task`` CPUs,
+    ``memory_per_task`` bytes of memory and the custom ``resources``: Ray would queue a task that
+    fits no node forever."""
     import ray
 
+    custom = dict(resources or {})
     nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
-    if any(r.get("CPU", 0) >= cpus_per_task and r.get("memory", 0) >= memory_per_task for r in nodes):
+    if any(
+        r.get("CPU", 0) >= cpus_per_task
+        and r.get("memory", 0) >= memory_per_task
+        and all(r.get(k, 0) >= v for k, v in custom.items())
+        for r in nodes
+    ):
         return
+    if custom and not any(all(r.get(k, 0) >= v for k, v in custom.items()) for r in nodes):
+        want = ", ".join(f"{k}={v:g}" for k, v in sorted(custom.items()))
+        raise RayResourceError(
+            f"no node of the Ray has the custom resources a task asks for (--task-resource {want}; "
+            f"{len(nodes)} node(s)): start nodes with ray start --resources, or every task would wait forever"
+        )
     cpus = max((r.get("CPU", 0) for r in nodes), default=0)
     mem = max((r.get("memory", 0) for r in nodes), default=0)
     need = f"{cpus_per_task:g} CPUs" + (f" and {memory_per_task >> 20} MiB" if memory_per_task else "")
@@ -185,6 +200,8 @@ class RayExecutor:
     """Bytes of memory Ray reserves per task (0: no reservation)."""
     max_retries: int = 3
     """Retries of a task whose worker died (system failures only)."""
+    resources: Mapping[str, float] = field(default_factory=dict)
+    """Custom Ray resources each task asks for (``--task-resource``): which nodes may run the build."""
 
     def map(
         self, fn: Callable[[BuildContext, Any], dict[str, Any]], ctx: BuildContext, items: Sequence[Any], desc: str
@@ -202,6 +219,8 @@ class RayExecutor:
         }
         if self.memory_per_task:
             opts["memory"] = self.memory_per_task
+        if self.resources:
+            opts["resources"] = dict(self.resources)
         remote = ray.remote(fn).options(**opts)
         ctx_ref = ray.put(ctx)
         refs = [remote.remote(ctx_ref, item) for item in items]
