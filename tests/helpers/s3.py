@@ -114,6 +114,8 @@ class S3Server:
             f"-master.port={p['master']}", f"-volume.port={p['volume']}", "-filer", f"-filer.port={p['filer']}",
             "-s3", f"-s3.port={p['s3']}", f"-s3.config={self.root / 'identities.json'}",
             "-master.volumeSizeLimitMB=64", "-volume.max=20",
+            # Off: they listen on fixed ports (8181, 9101), so a second server (a test's own) could not start.
+            "-s3.port.iceberg=0", "-s3.port.lance=0",
         ]  # fmt: skip
         log = open(self.log_path, "ab")  # noqa: SIM115  (the child holds it open)
         try:
