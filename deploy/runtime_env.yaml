@@ -7,8 +7,9 @@
 #
 # Ray uploads the working directory (this checkout, minus `excludes` and .gitignore'd paths) to
 # every node and puts it first on PYTHONPATH, so `flower_data` imports without an install; `pip`
-# installs the build's requirements (the core dependencies and the rlds extra of pyproject.toml)
-# into a virtualenv per node, once, cached by Ray.
+# installs the build's requirements (the core dependencies and the rlds and lerobot extras of
+# pyproject.toml; tests/test_deploy.py keeps the lists equal) into a virtualenv per node, once,
+# cached by Ray. Ray itself is already on the nodes.
 #
 # Credentials do NOT belong here: Ray shows a job's runtime environment in its dashboard and job
 # records. Give the nodes their own (an instance role / workload identity, or AWS_* variables in
@@ -28,11 +29,13 @@ pip:
     - h5py>=3.10
     - pyyaml>=6.0
     - pillow>=10.0
+    - simplejpeg>=1.9
     - tqdm>=4.66
     - matplotlib>=3.8
     - tensorflow-cpu>=2.15
     - tensorflow-datasets>=4.9.4
     - importlib_resources>=6.0
+    - av>=14
   pip_check: false
 env_vars:
   # Object-store endpoint of an S3-compatible store (MinIO, SeaweedFS, Ceph); not a secret.
