@@ -11,6 +11,8 @@ built (data/soups/demo/soup.json), else a small synthetic soup written here (224
 GPU mode runs the `flower` preset with random VLM weights (throughput does not depend on their
 values; no download), bf16 autocast, micro-batch --batch-size with --grad-accum accumulation, and
 reports samples/s per GPU and the data-wait fraction. Paper: ~530 samples/s per H100; aim >= 700.
+Augmentation runs on the GPU (the preset's run.augment_on=device; `--set run.augment_on=worker`
+for the loader's workers). benchmarks/gpu_whole_step.py measures step, loader and both, each way.
 """
 
 from __future__ import annotations

@@ -30,6 +30,7 @@ import torch
 from accelerate.utils import set_seed
 from tqdm.auto import tqdm
 
+from flower_train.augment_device import augment_batch
 from flower_train.checkpoint import load_checkpoint, load_ema, restore_rng, save_checkpoint, write_run_json
 from flower_train.ema import EMA
 from flower_train.metrics import MetricsWriter
@@ -220,7 +221,8 @@ class Trainer:
 
     def train_step(self, micro_batches: Iterable[Batch]) -> StepMetrics:
         """One optimiser step over exactly `optim.grad_accum` micro-batches (taken one at a time, each
-        just before its forward): set both learning rates, forward and backward each (gradients
+        just before its forward, and augmented on the device when it carries augmentation draws,
+        run.augment_on="device"): set both learning rates, forward and backward each (gradients
         synchronised across ranks on the last), clip each side, step both AdamWs and the EMA, unless a
         gradient norm is not finite (then nothing is updated and a warning names the step)."""
         acc, accum = self.acc, self.cfg.optim.grad_accum
@@ -235,7 +237,7 @@ class Trainer:
             batch = next(batches, None)
             if batch is None:
                 raise ValueError(f"train_step takes optim.grad_accum={accum} micro-batches, got {i}")
-            batch = to_device(batch, self.device)
+            batch = augment_batch(to_device(batch, self.device))  # run.augment_on=device: the draws it carries
             with contextlib.nullcontext() if i == accum - 1 else acc.no_sync(self.model):
                 out = self.model(batch)
                 acc.backward(out["loss"] / accum)

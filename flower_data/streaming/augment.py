@@ -119,3 +119,16 @@ def augment(img: Image.Image, p: AugmentParams) -> Image.Image:
         matrix = tuple(float(v) for row in np.concatenate([a, t[:, None]], axis=1) for v in row)
         img = img.convert("RGB", matrix)
     return img
+
+
+COLOUR_FIELDS = ("brightness", "contrast", "saturation", "hue", "order0", "order1", "order2", "order3")
+"""What each number of a packed draw's colour vector is (:func:`packed`)."""
+
+
+def packed(p: AugmentParams | None, h: int, w: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """A draw as numbers, as a batch ships it for the trainer's device (``run.augment_on="device"``):
+    the box (left, top, right, bottom) and the colour vector of :data:`COLOUR_FIELDS`. None (no
+    image: a view the sample lacks) gives the identity draw of an ``h`` x ``w`` image."""
+    if p is None:
+        return (0.0, 0.0, float(w), float(h)), (1.0, 1.0, 1.0, 0.0, 0.0, 1.0, 2.0, 3.0)
+    return tuple(float(v) for v in p.box), (p.brightness, p.contrast, p.saturation, p.hue, *map(float, p.order))

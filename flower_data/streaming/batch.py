@@ -20,10 +20,11 @@ import numpy as np
 import torch
 from PIL import Image
 
+from flower_data.images import rgbx_image
 from flower_data.shards import ShardSample
 from flower_data.skip_reasons import SkipReason
-from flower_data.streaming.augment import augment, sample_augment
-from flower_data.streaming.decode import SampleError, decode_jpeg, to_chw
+from flower_data.streaming.augment import AugmentParams, augment, packed, sample_augment
+from flower_data.streaming.decode import SampleError, decode_rgbx, to_chw
 
 
 class Batch(TypedDict):
@@ -60,8 +61,22 @@ class Batch(TypedDict):
     """``[B]`` ``"<dataset>/<shard key>"``."""
 
 
-#: The batch's keys, in order.
+class DeviceAugmentBatch(Batch, total=False):
+    """A training batch of a loader with ``augment_on="device"``: its images are as decoded, and each
+    image's augmentation draw (the one the worker would have applied) comes with it, for the trainer
+    to apply on its device (flower_train/augment_device.py; docs/streaming.md, Augmentation)."""
+
+    augment_box: dict[str, torch.Tensor]
+    """``{view: float64 [B, 4]}`` the crop (left, top, right, bottom) in pixels, resized back to (h, w);
+    ``(0, 0, w, h)`` where the view is missing."""
+    augment_colour: dict[str, torch.Tensor]
+    """``{view: float64 [B, 8]}`` brightness, contrast, saturation, hue, then the order of the four
+    ops (augment.COLOUR_FIELDS); the identity ``(1, 1, 1, 0, 0, 1, 2, 3)`` where the view is missing."""
+
+
+#: The batch's keys, in order (every batch has them; a DeviceAugmentBatch adds AUGMENT_KEYS).
 BATCH_KEYS: tuple[str, ...] = tuple(Batch.__annotations__)
+AUGMENT_KEYS: tuple[str, ...] = ("augment_box", "augment_colour")
 _ALIGN = 64  # every array of a batch starts on a cache line inside the one buffer
 
 
@@ -79,6 +94,8 @@ class Layout:
     """Dmax over the soup's action spaces."""
     max_proprio_dim: int
     """Pmax over the soup's datasets (0 when none has proprio)."""
+    augment_params: bool = False
+    """Ship each image's augmentation draw (AUGMENT_KEYS) instead of applying it (augment_on="device")."""
 
 
 def prompt(robot_type: str, action_space: str, instruction: str) -> str:
@@ -95,6 +112,9 @@ def _batch_specs(layout: Layout, b: int) -> list[tuple[str, str | None, tuple[in
     for v in layout.views:
         specs.append(("images", v, (b, 3, h, w), torch.uint8))
         specs.append(("image_mask", v, (b,), torch.bool))
+        if layout.augment_params:
+            specs.append(("augment_box", v, (b, 4), torch.float64))
+            specs.append(("augment_colour", v, (b, 8), torch.float64))
     specs += [
         ("actions", None, (b, layout.horizon, layout.max_action_dim), torch.float32),
         ("action_dim_mask", None, (b, layout.max_action_dim), torch.bool),
@@ -154,6 +174,7 @@ def empty_batch(
         assert buffer.dtype == torch.uint8 and buffer.numel() >= total, (buffer.dtype, buffer.numel(), total)
         buf = buffer
     tensors: dict[str, Any] = {"images": {}, "image_mask": {}}
+    tensors |= {k: {} for k in AUGMENT_KEYS if layout.augment_params}
     for off, (key, view, shape, dtype) in zip(offsets, specs, strict=True):
         n = math.prod(shape) * dtype.itemsize
         t = buf[off : off + n].view(dtype).view(shape)
@@ -196,13 +217,17 @@ def fill_row(
         )
     if s.proprio is not None and s.proprio.shape != (proprio_dim,):
         raise SampleError(SkipReason.WRONG_SHAPE, f"{where}: proprio {list(s.proprio.shape)}, expected [{proprio_dim}]")
-    images: dict[str, Image.Image] = {}
+    images: dict[str, Image.Image | np.ndarray] = {}
+    draws: dict[str, AugmentParams] = {}
     for v in layout.views:
         if v in s.images:
-            img = decode_jpeg(s.images[v], layout.image_size, where=f"{where} view {v}")
-            if rng is not None:
-                img = augment(img, sample_augment(rng, img.height, img.width))
-            images[v] = img
+            px = decode_rgbx(s.images[v], layout.image_size, where=f"{where} view {v}")
+            if rng is None:
+                images[v] = px  # RGBX words straight into the planes (to_chw)
+            elif layout.augment_params:  # the same draw, applied by the trainer on its device
+                images[v], draws[v] = px, sample_augment(rng, px.shape[0], px.shape[1])
+            else:
+                images[v] = augment(rgbx_image(px), sample_augment(rng, px.shape[0], px.shape[1]))
     for v in layout.views:
         got = images.get(v)
         if got is None:
@@ -211,6 +236,8 @@ def fill_row(
         else:
             to_chw(got, batch["images"][v][j])
             batch["image_mask"][v][j] = True
+        if layout.augment_params:
+            batch["augment_box"][v][j], batch["augment_colour"][v][j] = packed(draws.get(v), *layout.image_size)
     instruction = str(s.meta.get("language", ""))
     batch["language"][j] = instruction
     batch["prompt"][j] = prompt(robot_type, action_space, instruction)
@@ -229,7 +256,8 @@ def fill_row(
 def finish_batch(batch: dict[str, Any]) -> Batch:
     """The torch batch: views of the batch's one buffer (no copies) and the string lists."""
     t = batch["_tensors"]
-    return cast(Batch, {k: t[k] if k in t else batch[k] for k in BATCH_KEYS})
+    out = {k: t[k] if k in t else batch[k] for k in BATCH_KEYS}
+    return cast(Batch, out | {k: t[k] for k in AUGMENT_KEYS if k in t})  # the draws: augment_on="device"
 
 
 # --- the worker's ring of buffers and the main process's copy -------------------------------------
