@@ -9,7 +9,8 @@ same build gives the same bytes)::
                 shards: [{name, samples, bytes, sha256}, ...],
                 statistics: {action: {mean, std, min, max, q01, q99, mask}, proprio: {...} | null,
                              num_transitions, num_trajectories},
-                skipped: {reason: count}, has_proprio, proprio_dim, action_dim}, ...]
+                skipped: {reason: count}, has_proprio, proprio_dim, action_dim,
+                val_shards: [...], val_episodes}, ...]   # these two only where the build held some out
 
 ``weight`` is the dataset's normalised sampling share (weights sum to 1). Shard names are paths
 relative to the folder (or URL) that holds ``soup.json``; :meth:`SoupIndex.shard_urls` resolves
@@ -29,7 +30,7 @@ import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 from flower_data.action_spaces import ActionSpace
 from flower_data.shards import ShardInfo
@@ -74,9 +75,17 @@ class SoupDataset:
     """Proprio dimension (0 without proprio)."""
     action_dim: int
     """Action dimension (equals the action space's ``dim``)."""
+    val_shards: tuple[ShardInfo, ...] = ()
+    """Validation shards (the episodes the build held out, ``val_fraction``): not part of the mixture."""
+    val_episodes: int = 0
+    """Episodes in ``val_shards``."""
+
+    @property
+    def val_samples(self) -> int:
+        return sum(s.samples for s in self.val_shards)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "name": self.name,
             "weight": self.weight,
             "robot_type": self.robot_type,
@@ -91,6 +100,9 @@ class SoupDataset:
             "proprio_dim": self.proprio_dim,
             "action_dim": self.action_dim,
         }
+        if self.val_shards:  # only then: a soup without validation is the soup.json it was before them
+            out |= {"val_shards": [s.to_dict() for s in self.val_shards], "val_episodes": self.val_episodes}
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SoupDataset:
@@ -108,10 +120,14 @@ class SoupDataset:
             has_proprio=bool(d["has_proprio"]),
             proprio_dim=int(d["proprio_dim"]),
             action_dim=int(d["action_dim"]),
+            val_shards=tuple(ShardInfo.from_dict(s) for s in d.get("val_shards", ())),
+            val_episodes=int(d.get("val_episodes", 0)),
         )
 
 
-_DATASET_FIELDS = tuple(SoupDataset.__dataclass_fields__)
+#: Fields a dataset record may leave out (written only where the build held out validation episodes).
+_OPTIONAL_DATASET_FIELDS = ("val_shards", "val_episodes")
+_DATASET_FIELDS = tuple(f for f in SoupDataset.__dataclass_fields__ if f not in _OPTIONAL_DATASET_FIELDS)
 _TOP_FIELDS = (
     "format",
     "version",
@@ -179,17 +195,26 @@ class SoupIndex:
     def with_location(self, location: str) -> SoupIndex:
         return replace(self, location=location)
 
-    def shard_urls(self, dataset: str, root: str | None = None) -> list[str]:
-        """Paths (local index) or URLs (index loaded over http) of ``dataset``'s shards, in order.
+    def shard_urls(self, dataset: str, root: str | None = None, *, split: str = "train") -> list[str]:
+        """Paths (local index) or URLs (index loaded over http) of ``dataset``'s shards, in order
+        (``split="val"``: its validation shards).
 
         ``root`` overrides where the index lives (a folder or URL base)."""
         base = root if root is not None else self.location
         if not base:
             raise ValueError(f"soup {self.name!r}: no location to resolve shard names against; load it with load_soup")
-        names = [s.name for s in self.dataset(dataset).shards]
+        d = self.dataset(dataset)
+        names = [s.name for s in (d.val_shards if split == "val" else d.shards)]
         if _is_url(base):
             base = base if base.endswith("/") else base + "/"
             return [urllib.parse.urljoin(base, urllib.parse.quote(n)) for n in names]
+        if _has_scheme(base):  # s3://, gs://, hf://: keys under the index's prefix (a query stays last)
+            from flower_data import fs
+
+            bad = [n for n in names if "?" in n or "#" in n]
+            if bad:
+                raise SoupFormatError(f"soup {self.name!r}: shard name {bad[0]!r} cannot be an object key ('?' or '#')")
+            return [fs.join(base, n) for n in names]
         return [os.path.join(base, *n.split("/")) for n in names]
 
     # -- validation and (de)serialisation --------------------------------------------------------
@@ -231,12 +256,17 @@ class SoupIndex:
             shard_sum = sum(s.samples for s in d.shards)
             if shard_sum != d.samples:
                 raise bad(f"{dw}: samples is {d.samples} but its shards hold {shard_sum}")
-            shard_names = [s.name for s in d.shards]
+            shard_names = [s.name for s in (*d.shards, *d.val_shards)]
             if len(set(shard_names)) != len(shard_names):
-                raise bad(f"{dw}: duplicate shard names")
-            for s in d.shards:
-                if _is_url(s.name) or s.name.startswith("/") or ".." in s.name.split("/"):
-                    raise bad(f"{dw}: shard name {s.name!r} must be a relative path inside the soup folder")
+                raise bad(f"{dw}: duplicate shard names (training and validation shards included)")
+            if d.val_episodes < 0 or (d.val_episodes == 0) != (not d.val_shards):
+                raise bad(f"{dw}: val_episodes {d.val_episodes} does not fit its {len(d.val_shards)} val_shards")
+            for s in (*d.shards, *d.val_shards):
+                if _has_scheme(s.name) or s.name.startswith(("/", "\\")) or ".." in re.split(r"[/\\]", s.name):
+                    raise bad(
+                        f"{dw}: shard name {s.name!r} points outside the soup's folder or prefix; shard names "
+                        "must be relative paths inside it (no URL, no leading '/', no '..')"
+                    )
             if d.episodes < 0 or any(v < 0 for v in d.skipped.values()):
                 raise bad(f"{dw}: episodes and skipped counts must be >= 0")
             st = d.statistics
@@ -280,7 +310,8 @@ class SoupIndex:
             )
         _check_fields(d, _TOP_FIELDS, source)
         for i, ds in enumerate(d["datasets"]):
-            _check_fields(ds, _DATASET_FIELDS, f"{source}: datasets[{i}] ({ds.get('name', '?')!r})")
+            where = f"{source}: datasets[{i}] ({ds.get('name', '?')!r})"
+            _check_fields(ds, _DATASET_FIELDS, where, optional=_OPTIONAL_DATASET_FIELDS)
         try:
             return cls(
                 name=d["name"],
@@ -306,13 +337,13 @@ class SoupIndex:
         return cls.from_dict(d, location=location, source=source)
 
 
-def _check_fields(d: Mapping[str, Any], fields: Sequence[str], source: str) -> None:
+def _check_fields(d: Mapping[str, Any], fields: Sequence[str], source: str, optional: Sequence[str] = ()) -> None:
     if not isinstance(d, Mapping):
         raise SoupFormatError(f"{source}: expected a JSON object")
     missing = [f for f in fields if f not in d]
     if missing:
         raise SoupFormatError(f"{source}: missing fields {missing}")
-    unknown = sorted(set(d) - set(fields))
+    unknown = sorted(set(d) - set(fields) - set(optional))
     if unknown:
         raise SoupFormatError(f"{source}: unknown fields {unknown}; expected {list(fields)}")
 
@@ -323,15 +354,54 @@ def validate(index: SoupIndex) -> None:
 
 
 def _is_url(s: str) -> bool:
+    """An http(s) or file URL: resolved with urllib's rules (``shard_urls``)."""
     return urllib.parse.urlsplit(s).scheme in ("http", "https", "file")
+
+
+def _remote_failure(file: str, query: str, e: BaseException) -> str:
+    """Why reading the remote soup index ``file`` failed, in words (the store's own, or which of
+    bucket and key is missing)."""
+    from flower_data import fs
+
+    cause = e.__cause__ if isinstance(e, fs.StorageError) and e.__cause__ is not None else e
+    if not isinstance(cause, FileNotFoundError):
+        return str(cause)
+    scheme, rest = file.split("://", 1)
+    bucket = rest.split("/", 1)[0]
+    if scheme in ("s3", "gs", "gcs"):
+        try:
+            if not fs.exists(f"{scheme}://{bucket}" + ("?" + query if query else "")):
+                return f"bucket {bucket!r} does not exist"
+        except OSError:
+            pass
+    return "no such object"
+
+
+def _has_scheme(s: str) -> bool:
+    """Any URL (``scheme:...``, ``s3://...``): never a relative shard name."""
+    return "://" in s or bool(urllib.parse.urlsplit(s).scheme)
 
 
 def _soup_file(path: str) -> str:
     return path if path.endswith(".json") else path.rstrip("/") + "/" + SOUP_FILE
 
 
-def write_soup(path: str | os.PathLike[str], index: SoupIndex) -> Path:
-    """Write ``index`` atomically. ``path`` is the ``soup.json`` file or the folder to hold it."""
+@overload
+def write_soup(path: Path, index: SoupIndex) -> Path: ...
+@overload
+def write_soup(path: str | os.PathLike[str], index: SoupIndex) -> Path | str: ...
+def write_soup(path: str | os.PathLike[str], index: SoupIndex) -> Path | str:
+    """Write ``index`` atomically. ``path`` is the ``soup.json`` file or the folder to hold it: a local
+    one (returns its Path) or a remote location (``flower_data.fs``; one whole object, returns its
+    location)."""
+    from flower_data import fs
+
+    if fs.is_remote(path):
+        where = os.fspath(path)
+        if not where.partition("?")[0].endswith(".json"):
+            where = fs.join(where, SOUP_FILE)
+        fs.write_bytes(where, index.to_json().encode("utf-8"))
+        return where
     target = Path(_soup_file(os.fspath(path)))
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.parent / f".{target.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
@@ -345,8 +415,24 @@ def write_soup(path: str | os.PathLike[str], index: SoupIndex) -> Path:
 
 
 def load_soup(path_or_url: str | os.PathLike[str], *, timeout: float = 60.0) -> SoupIndex:
-    """Read a soup index from a local path or an http(s) URL (the ``soup.json`` or its folder)."""
+    """Read a soup index (the ``soup.json`` or its folder) from a local path or ``file://`` URL, an
+    http(s) URL, or an object store through :mod:`flower_data.fs` (``s3://bucket/soups/x``, ``gs://``,
+    ``hf://``); its shard names resolve against the same place."""
+    from flower_data import fs
+
     src = os.fspath(path_or_url)
+    scheme = fs.scheme_of(src)
+    if scheme and scheme not in ("http", "https"):
+        base, sep, query = src.partition("?")  # a query (endpoint_override=...) belongs to the location
+        obj = _soup_file(base)
+        where = fs.display(obj)
+        try:
+            text = fs.read_text(obj + sep + query)
+        except (OSError, UnicodeDecodeError) as e:
+            raise SoupFormatError(f"cannot load soup index from {where}: {_remote_failure(obj, query, e)}") from e
+        return SoupIndex.from_json(text, location=obj.rsplit("/", 1)[0] + sep + query, source=where)
+    if scheme == "" and src.startswith("file://"):
+        src = str(fs.local_path(src))
     if _is_url(src):
         url = _soup_file(src)
         try:

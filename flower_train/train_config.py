@@ -32,6 +32,7 @@ class ConfigError(ValueError):
 
 ScheduleKind = Literal["tri_stage", "inverse_sqrt", "constant"]
 Precision = Literal["auto", "bf16", "fp32"]
+AugmentOn = Literal["worker", "device"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -138,14 +139,25 @@ class RunConfig:
     shuffle_buffer: int | None = None
     """Loader sample shuffle buffer; None = the loader's default."""
     cache_dir: str | None = None
-    """Local cache for remote shards; None = no cache."""
+    """Local cache for remote shards (http(s), s3://, gs://, hf://), whole and checked; None = no cache."""
+    cache_limit_bytes: int | None = None
+    """Size limit of run.cache_dir in bytes (least recently used shards evicted; nothing without
+    run.cache_dir); None = unlimited."""
     verify: bool = True
     """Loader: check each shard's sha256 against soup.json and each sample's values against the batch
     contract (counted skips ``checksum_mismatch`` / ``bad_values``)."""
     stall_timeout_s: int = 30
     """Loader: give up on a remote read that delivers no byte (or under 1 KiB/s) this long, then retry."""
+    augment_on: AugmentOn = "worker"
+    """Where the training augmentation runs: "worker" (Pillow, in the loader's workers) or "device"
+    (the workers draw the same parameters and ship them; the trainer applies them to the batch on
+    its device, flower_train/augment_device.py, same pixels). `flower` preset: device (on a GPU it
+    costs little and takes about two thirds of the workers' CPU per image off them); default worker
+    (on a CPU the workers augment in parallel, the training process would do it serially)."""
     precision: Precision = "auto"
-    """auto = bf16 autocast on GPU, fp32 on CPU; bf16 or fp32 to force."""
+    """auto = the launcher's mixed precision (`accelerate launch --mixed_precision`, its config file:
+    ACCELERATE_MIXED_PRECISION) when it sets one, else bf16 autocast on GPU and fp32 on CPU; bf16 or
+    fp32 to force (docs/pretrain.md, "Mixed precision")."""
     find_unused_parameters: bool = True
     """DDP option: needed when a batch misses an action space (its heads get no gradient)."""
     log_every: int = 10
@@ -155,7 +167,12 @@ class RunConfig:
     keep_last: int = 3
     """Checkpoints kept (older ones are deleted after a new one is complete)."""
     tensorboard: bool = True
-    """Log through accelerate's tensorboard tracker into RUN/tensorboard."""
+    """Switch for the trackers of run.log_with (false: none of them; metrics.jsonl is always written)."""
+    log_with: tuple[str, ...] = ("tensorboard",)
+    """Experiment trackers, through accelerate's: any of tensorboard (RUN/tensorboard), wandb, trackio,
+    mlflow (comma-separated); empty or `none` = metrics.jsonl only."""
+    tracker_project: str = "flower-pretrain"
+    """Project (wandb, trackio) or experiment (mlflow) the run is logged under; the run is named after RUN."""
     plot: bool = True
     """Write RUN/plots/training.png from metrics.jsonl at the end."""
     debug_keys: bool = False
@@ -169,10 +186,26 @@ class RunConfig:
             raise ConfigError(f"run.global_batch_size must be >= 1 or None, got {self.global_batch_size}")
         if self.stall_timeout_s < 1:
             raise ConfigError(f"run.stall_timeout_s must be >= 1, got {self.stall_timeout_s}")
+        if self.cache_limit_bytes is not None and self.cache_limit_bytes < 1:
+            raise ConfigError(f"run.cache_limit_bytes must be >= 1 or None, got {self.cache_limit_bytes}")
         if self.num_workers < 0:
             raise ConfigError(f"run.num_workers must be >= 0, got {self.num_workers}")
+        check_trackers(self.log_with)
         if self.shuffle_buffer is not None and self.shuffle_buffer < 1:
             raise ConfigError(f"run.shuffle_buffer must be >= 1 or None, got {self.shuffle_buffer}")
+
+
+TRACKERS = ("tensorboard", "wandb", "trackio", "mlflow")
+
+
+def check_trackers(names: Iterable[str]) -> None:
+    """ConfigError for a run.log_with entry that is not one of TRACKERS (`none` alone is allowed)."""
+    names = list(names)
+    for n in names:
+        if n not in TRACKERS and not (n == "none" and len(names) == 1):
+            close = difflib.get_close_matches(n, TRACKERS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"run.log_with: unknown tracker {n!r}; choose from {', '.join(TRACKERS)} (or none){hint}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -258,6 +291,7 @@ def train_preset(name: str) -> TrainConfig:
                 global_batch_size=1024,
                 max_steps=600_000,
                 num_workers=8,
+                augment_on="device",
                 log_every=50,
                 save_every=5000,
             ),

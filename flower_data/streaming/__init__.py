@@ -4,9 +4,10 @@ Stages (one module each)::
 
     mixing.py     which dataset each sample slot draws from   (pure: seed, rank, sample counter)
     partition.py  which samples each (rank, worker) stream reads, in which order (pure: positions)
-    reader.py     the shard source: raw samples of shard runs, local / http(s) (curl) / cached, checked
-                  against soup.json's SHA-256, every remote read bounded in time, faults as markers
-                  (tar parsing: flower_data.shards.iter_tar)
+    reader.py     the shard source: raw samples of shard runs, local / remote / cached, checked
+                  against soup.json's SHA-256, faults as markers (tar parsing: flower_data.shards.iter_tar)
+    remote.py     remote shard streams, every read bounded in time: http(s) through curl, s3:// gs://
+                  hf:// in ranged reads through flower_data.fs; their faults as skip reasons
     decode.py     raw sample -> ShardSample (flower_data.shards.decode_sample), the value contract,
                   JPEG decode and the image planes
     augment.py    the training augmentation of one image

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -26,9 +27,11 @@ class LoaderConfig:
     views: tuple[str, ...]
     """Image views in every batch."""
     cache_dir: str | None
-    """Where whole remote shards are cached (None: stream them)."""
+    """Local folder where whole remote shards (http(s), s3, gs, hf) are cached, checked against the
+    index's SHA-256 as they download (None: stream them)."""
     cache_limit_bytes: int | None
-    """Size limit of the cache (least recently used shards are evicted); None = unlimited."""
+    """Size limit of the cache (least recently used shards are evicted; the shard in use is kept, so
+    the cache may exceed it by one shard); None = unlimited."""
     retries: int
     """Attempts per remote shard read before its samples are skipped (connection_error, http_error, ...)."""
     retry_delay: float
@@ -43,6 +46,10 @@ class LoaderConfig:
     stall_timeout_s: int = 30
     """Seconds a remote read may go without a byte (or stay below 1 KiB/s) before it is aborted,
     then retried, then skipped as connection_error."""
+    augment_on: Literal["worker", "device"] = "worker"
+    """Where training augmentation runs: "worker" applies it while filling the batch; "device" draws
+    the same parameters, ships them in the batch (batch.DeviceAugmentBatch) and leaves the images as
+    decoded, for the trainer to apply on its device. Never changes which samples come, or the draws."""
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -55,8 +62,12 @@ class LoaderConfig:
             raise ValueError(f"shuffle_buffer must be >= 1, got {self.shuffle_buffer}")
         if not self.views:
             raise ValueError("views must name at least one image view, e.g. ('primary',)")
+        if self.cache_limit_bytes is not None and self.cache_limit_bytes < 1:
+            raise ValueError(f"cache_limit_bytes must be >= 1 or None, got {self.cache_limit_bytes}")
         if self.retries < 1:
             raise ValueError(f"retries must be >= 1, got {self.retries}")
+        if self.augment_on not in ("worker", "device"):
+            raise ValueError(f"augment_on must be 'worker' or 'device', got {self.augment_on!r}")
         if not isinstance(self.stall_timeout_s, int) or self.stall_timeout_s < 1:
             raise ValueError(f"stall_timeout_s must be a whole number of seconds >= 1, got {self.stall_timeout_s!r}")
 

@@ -16,7 +16,7 @@ import logging
 from collections import deque
 from collections.abc import Iterator, Sequence
 from dataclasses import replace
-from typing import Any, cast
+from typing import Any, Literal, cast
 
 import numpy as np
 import torch
@@ -78,6 +78,7 @@ def _layout(soup: SoupIndex, cfg: LoaderConfig) -> Layout:
         horizon=soup.chunk_length,
         max_action_dim=soup.max_action_dim,
         max_proprio_dim=soup.max_proprio_dim,
+        augment_params=cfg.train and cfg.augment_on == "device",
     )
 
 
@@ -122,6 +123,9 @@ class _Cursor:
         if w is None or not w.first_position <= self.position < w.first_position + w.size:
             self._slots, self._slot_urls = [], []  # free the old window before reading the next
             w, _ = self.part.window_at(self.position)
+            if self.reader.prefetches:  # remote shards into a cache: this window's later ones and the next's
+                following, _ = self.part.window_at(w.first_position + w.size)
+                self.reader.prefetch(self.refs[p.shard] for p in (*w.pieces[1:], *following.pieces))
             for piece in w.pieces:
                 ref = self.refs[piece.shard]
                 items, error = self.reader.read(ref, piece.start, piece.stop)
@@ -459,8 +463,10 @@ def make_loader(
     pin_memory: bool = False,
     verify: bool = True,
     stall_timeout_s: int = 30,
+    augment_on: Literal["worker", "device"] = "worker",
 ) -> FlowerLoader:
-    """The loader of one rank (see :class:`LoaderConfig` for the arguments); ``soup`` is a path, URL or index."""
+    """The loader of one rank (see :class:`LoaderConfig` for the arguments); ``soup`` is a path, an
+    http(s) URL, an object-store location (``s3://bucket/soups/x``, gs://, hf://) or an index."""
     index = load_soup(soup) if isinstance(soup, str) else soup
     cfg = LoaderConfig(
         batch_size=batch_size,
@@ -479,5 +485,6 @@ def make_loader(
         pin_memory=pin_memory,
         verify=verify,
         stall_timeout_s=stall_timeout_s,
+        augment_on=augment_on,
     )
     return FlowerLoader(index, cfg)

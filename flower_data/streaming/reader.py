@@ -5,12 +5,13 @@ shard, as :func:`flower_data.shards.iter_tar` (the format's one tar reader) pars
 become :class:`Missing` markers with a reason instead of exceptions, so a stream can count them and
 go on:
 
-* ``missing_shard``: a local shard file that does not exist or cannot be opened;
+* ``missing_shard``: a local shard file that does not exist or cannot be opened, or an object the
+  store says does not exist (after ``retries`` attempts);
 * ``connection_error``: a remote shard whose server could not be reached (refused, name not
   resolved), timed out or stalled (below ``STALL_BYTES_PER_S`` for ``stall_timeout_s``), after
   ``retries`` attempts;
-* ``http_error``: a remote shard that failed otherwise (an HTTP error status) after ``retries``
-  attempts;
+* ``http_error``: a remote shard that failed otherwise (an HTTP error status; an object store's
+  access denied or server error) after ``retries`` attempts;
 * ``checksum_mismatch``: a shard whose bytes are not the ones the index's size and SHA-256 name;
 * ``truncated_tar``: a shard whose tar data ends early or is damaged (every sample from the
   damage to the shard's end, as the index counts them, is missing).
@@ -29,9 +30,10 @@ Verification (``verify=True``, the default; an index entry without a SHA-256 is 
   before a shard's end (its slice ends inside the shard) cannot check it. Use a cache for
   verification before use.
 
-Remote shards (http/https) are read with ``curl`` (:class:`CurlStream`). With a ``cache_dir`` a
-remote shard is downloaded whole, checked, renamed into the cache and read from there; the cache
-is kept under ``cache_limit_bytes`` by evicting the least recently used shards.
+Remote shards are read as streams (remote.py): http(s) with ``curl`` (:class:`CurlStream`),
+``s3://``, ``gs://`` and ``hf://`` through :mod:`flower_data.fs` (:class:`ObjectStream`). With a
+``cache_dir`` a remote shard is downloaded whole, checked, renamed into the cache and read from
+there; the cache is kept under ``cache_limit_bytes`` by evicting the least recently used shards.
 """
 
 from __future__ import annotations
@@ -40,28 +42,49 @@ import contextlib
 import hashlib
 import logging
 import os
-import select
-import subprocess
+import queue
+import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from flower_data import fs
 from flower_data.shards import RawSample, ShardTarError, iter_tar, sha256_stream
 from flower_data.skip_reasons import SkipReason
+from flower_data.streaming.remote import (
+    CONNECT_TIMEOUT_S,
+    STALL_BYTES_PER_S,
+    CurlStream,
+    ObjectStream,
+    ReadFault,
+    is_remote,
+    open_curl,
+    open_remote,
+)
+
+__all__ = [  # the stream classes live in remote.py; these names are the reader's interface too
+    "CONNECT_TIMEOUT_S",
+    "STALL_BYTES_PER_S",
+    "CurlStream",
+    "Missing",
+    "ObjectStream",
+    "ReadFault",
+    "ShardCache",
+    "ShardReader",
+    "ShardRef",
+    "is_remote",
+    "open_curl",
+    "open_remote",
+    "verify_file",
+]
 
 log = logging.getLogger("flower_data.streaming")
 
-STALL_BYTES_PER_S = 1024
-"""A remote read slower than this for ``stall_timeout_s`` seconds is aborted (curl ``--speed-limit``)."""
-CONNECT_TIMEOUT_S = 10
-"""curl ``--connect-timeout``."""
-# curl exit codes of a server that could not be reached or stopped answering: proxy or host not
-# resolved (5, 6), connection refused (7), partial transfer (18), timeout or stall (28), TLS
-# handshake (35), empty reply (52), send or receive failure (55, 56). The rest (22: HTTP >= 400) is http_error.
-_CONNECTION_EXITS = frozenset({5, 6, 7, 18, 28, 35, 52, 55, 56})
+PREFETCH_THREADS = 2
+"""Background downloads into a shard cache per process (see :meth:`ShardCache.prefetch`)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -77,7 +100,7 @@ class ShardRef:
     """Where a shard is and what the index says about it."""
 
     url: str
-    """Local path or http(s) URL."""
+    """Local path, http(s) URL or object-store location (s3://, gs://, hf://)."""
     samples: int
     """Sample count from the index."""
     bytes: int
@@ -86,88 +109,6 @@ class ShardRef:
     """SHA-256 from the index ("" = unknown: not verified, not cacheable)."""
     cache_name: str
     """The shard's name in the index."""
-
-
-class ReadFault(OSError):
-    """A shard read that failed for a known reason (``reason`` is the stats counter)."""
-
-    def __init__(self, message: str, reason: SkipReason):
-        super().__init__(message)
-        self.reason = reason
-
-
-def is_remote(url: str) -> bool:
-    return url.startswith(("http://", "https://"))
-
-
-class CurlStream:
-    """curl's output as a byte stream; a failed transfer raises :class:`ReadFault`
-    (``connection_error`` or ``http_error``, from curl's exit status) on the read that reaches its end.
-
-    Every transfer is bounded: curl's ``--connect-timeout``, ``--speed-limit``/``--speed-time``
-    (a trickle below ``STALL_BYTES_PER_S``; curl averages over its last ~5 s, so after a burst it
-    notices late), and here a read that waits ``stall_timeout_s`` for a single byte kills curl (a
-    server that sent part of a shard and went silent). Not webdataset's ``gopen.Pipe``: it decides
-    failure by polling curl after each read, and when the output ends before curl has exited (a
-    refused connection: no bytes, exit 7 a moment later) the read looks like an empty tar.
-    """
-
-    def __init__(self, url: str, *, stall_timeout_s: int = 30, connect_timeout_s: int = CONNECT_TIMEOUT_S):
-        self.url = url
-        self.stall_timeout_s = stall_timeout_s
-        cmd = ["curl", "-f", "-sS", "-L", "-N", "--connect-timeout", str(connect_timeout_s)]
-        cmd += ["--speed-limit", str(STALL_BYTES_PER_S), "--speed-time", str(stall_timeout_s), url]
-        # stderr: curl's one-line reason (-S), read only after it exited, so the pipe cannot fill.
-        self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0)
-        self._fd = self._proc.stdout.fileno()  # type: ignore[union-attr]
-        self._buf = bytearray()  # deleting from its front is cheap (CPython moves a start offset)
-        self._eof = False
-
-    def read(self, n: int = -1) -> bytes:
-        while not self._eof and (n < 0 or len(self._buf) < n):
-            self._fill()
-        k = len(self._buf) if n < 0 else min(n, len(self._buf))
-        data = bytes(self._buf[:k])
-        del self._buf[:k]
-        return data
-
-    def _fill(self) -> None:
-        ready, _, _ = select.select([self._fd], [], [], self.stall_timeout_s)
-        if not ready:
-            self._proc.kill()
-            raise ReadFault(
-                f"{self.url}: no data for {self.stall_timeout_s} s, gave up (stalled)", SkipReason.CONNECTION_ERROR
-            )
-        chunk = os.read(self._fd, 1 << 16)
-        if chunk:
-            self._buf += chunk
-            return
-        self._eof = True
-        status = self._proc.wait()  # the output ended: curl's exit status says how the transfer went
-        if status != 0:
-            err = self._proc.stderr.read() if self._proc.stderr else b""
-            msg = err.decode("utf-8", "replace").strip() or "curl failed"
-            reason = SkipReason.CONNECTION_ERROR if status in _CONNECTION_EXITS else SkipReason.HTTP_ERROR
-            raise ReadFault(f"{self.url}: {msg} (curl exit {status})", reason)
-
-    def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.kill()  # closed before the end: the rest is not wanted
-        self._proc.wait()
-        for pipe in (self._proc.stdout, self._proc.stderr):
-            if pipe is not None:
-                pipe.close()
-
-    def __enter__(self) -> CurlStream:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def open_curl(url: str, *, stall_timeout_s: int = 30) -> IO[bytes]:
-    """The default opener of remote shards."""
-    return CurlStream(url, stall_timeout_s=stall_timeout_s)  # type: ignore[return-value]
 
 
 class _HashingStream:
@@ -234,12 +175,72 @@ def verify_file(f: IO[bytes], path: str, ref: ShardRef, *, mtime: bool = True) -
 
 class ShardCache:
     """A folder of whole downloaded shards named by their SHA-256, kept under a size limit (least
-    recently used out)."""
+    recently used out). Downloads go to ``.<name>.<pid>.<random>.part`` beside their entry; those of
+    processes that are gone (a worker killed mid-download) are removed when a cache is opened.
+    Shards a stream will need soon can be downloaded in the background (:meth:`prefetch`)."""
 
     def __init__(self, root: str, limit_bytes: int | None):
         self.root = Path(root)
         self.limit_bytes = limit_bytes
         self.root.mkdir(parents=True, exist_ok=True)
+        self._sweep_parts()
+        self._lock = threading.Lock()
+        self._queued: dict[Path, tuple[ShardRef, Callable[[str], IO[bytes]]]] = {}
+        self._running: dict[Path, threading.Event] = {}
+        self._todo: queue.SimpleQueue[Path] = queue.SimpleQueue()
+        self._threads = 0
+
+    def prefetch(self, ref: ShardRef, opener: Callable[[str], IO[bytes]]) -> None:
+        """Download ``ref`` into the cache in the background (``PREFETCH_THREADS`` daemon threads),
+        unless it is there, queued or under way, or the limit leaves little room (under four shards
+        of its size). Nothing is counted here: a failed prefetch leaves the shard to the read that
+        needs it, which downloads it with its retries and counts what fails."""
+        if not ref.sha256 or (self.limit_bytes is not None and self.limit_bytes < 4 * ref.bytes):
+            return
+        target = self.path(ref)
+        with self._lock:
+            if target in self._queued or target in self._running or target.is_file():
+                return
+            self._queued[target] = (ref, opener)
+            self._todo.put(target)
+            if self._threads < PREFETCH_THREADS:
+                self._threads += 1
+                threading.Thread(target=self._prefetcher, name="flower-prefetch", daemon=True).start()
+
+    def _prefetcher(self) -> None:
+        while True:
+            try:
+                target = self._todo.get(timeout=5.0)
+            except queue.Empty:
+                with self._lock:
+                    if self._todo.empty():  # idle: end (a later prefetch starts a thread again)
+                        self._threads -= 1
+                        return
+                continue
+            with self._lock:
+                job = self._queued.pop(target, None)
+                if job is None or target.is_file():
+                    continue  # a read took it over before it started, or another worker fetched it
+                done = self._running[target] = threading.Event()
+            try:
+                self._download(target, job[0], job[1])
+            except Exception as e:  # the read that needs the shard tries again and counts the fault
+                log.debug("%s: prefetch failed (%s); the read that needs it downloads it", job[0].url, e)
+            finally:
+                with self._lock:
+                    del self._running[target]
+                done.set()
+
+    def _sweep_parts(self) -> None:
+        for p in self.root.glob("*/.*.part"):
+            try:
+                pid = int(p.name.rsplit(".", 3)[-3])
+                os.kill(pid, 0)  # raises if no such process: its download will never finish
+            except ProcessLookupError:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+            except (ValueError, IndexError, PermissionError):
+                pass  # not one of ours, or another user's live process
 
     def path(self, ref: ShardRef) -> Path:
         """``<root>/<sha256[:2]>/<sha256>.tar``: content-addressed, so builds that reuse shard names
@@ -251,8 +252,14 @@ class ShardCache:
     def fetch(self, ref: ShardRef, opener: Callable[[str], IO[bytes]], *, verify: bool = True) -> Path:
         """The cached copy of ``ref``, downloading it first if needed. A download is always checked
         against the index's size and SHA-256; with ``verify`` a copy already there is hashed once per
-        process, and a bad one is replaced."""
+        process, and a bad one is replaced. A prefetch of it still queued is taken over; one under way
+        is waited for (it is bounded like any remote read)."""
         target = self.path(ref)
+        with self._lock:
+            self._queued.pop(target, None)
+            running = self._running.get(target)
+        if running is not None:
+            running.wait()
         if target.is_file():
             try:
                 if verify:
@@ -268,6 +275,11 @@ class ShardCache:
                     target.unlink()
             except FileNotFoundError:
                 pass  # evicted by another worker just now
+        self._download(target, ref, opener)
+        return target
+
+    def _download(self, target: Path, ref: ShardRef, opener: Callable[[str], IO[bytes]]) -> None:
+        """Download ``ref`` to ``target``, checked against its size and SHA-256, then keep the limit."""
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.parent / f".{target.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.part"
         h = hashlib.sha256()
@@ -286,7 +298,6 @@ class ShardCache:
         with contextlib.suppress(FileNotFoundError):
             _file_digests[_file_key(str(target), target.stat(), mtime=False)] = ref.sha256
         self.evict(keep=target)
-        return target
 
     def evict(self, keep: Path) -> None:
         if self.limit_bytes is None:
@@ -323,9 +334,22 @@ class ShardReader:
         self.retries = retries
         self.retry_delay = retry_delay
         self.verify = verify
-        self._remote_opener = opener or (lambda url: open_curl(url, stall_timeout_s=stall_timeout_s))
+        self._remote_opener = opener or (lambda url: open_remote(url, stall_timeout_s=stall_timeout_s))
         self._open: tuple[str, int, Iterator[RawSample], IO[bytes]] | None = None  # url, next index, samples, file
         self.opened = 0  # number of times a shard stream was opened (tests check the reuse)
+
+    @property
+    def prefetches(self) -> bool:
+        """Whether :meth:`prefetch` does anything (remote shards into a cache)."""
+        return self.cache is not None
+
+    def prefetch(self, refs: Iterable[ShardRef]) -> None:
+        """Start downloading the remote ones of ``refs`` into the cache (a stream's coming shards)."""
+        if self.cache is None:
+            return
+        for ref in refs:
+            if is_remote(ref.url) and ref.sha256:
+                self.cache.prefetch(ref, self._remote_opener)
 
     def close(self) -> None:
         if self._open is not None:
@@ -336,7 +360,7 @@ class ShardReader:
     def _start(self, ref: ShardRef, index: int) -> tuple[Iterator[RawSample], IO[bytes]]:
         f: IO[bytes]
         if not is_remote(ref.url):
-            f = open(ref.url, "rb")  # noqa: SIM115 (held open across calls; closed in close())
+            f = open(fs.local_path(ref.url), "rb")  # noqa: SIM115 (held open across calls; closed in close())
             if self.verify:
                 try:
                     verify_file(f, ref.url, ref)  # before any sample of it is handed on
@@ -344,7 +368,10 @@ class ShardReader:
                     f.close()
                     raise
         elif self.cache is not None:
-            f = open(self.cache.fetch(ref, self._remote_opener, verify=self.verify), "rb")  # noqa: SIM115
+            try:
+                f = open(self.cache.fetch(ref, self._remote_opener, verify=self.verify), "rb")  # noqa: SIM115
+            except FileNotFoundError:  # evicted between its fetch and this open (another worker's download)
+                f = open(self.cache.fetch(ref, self._remote_opener, verify=self.verify), "rb")  # noqa: SIM115
         else:
             f = self._remote_opener(ref.url)
             if self.verify and ref.sha256:
