@@ -11,6 +11,7 @@ DEMO_DATA ?= data/demo
 DEMO_SOUP ?= data/soups/demo
 DEMO_RUN ?= runs/demo
 DEMO_STEPS ?= 300
+DEMO_EVAL_EVERY ?= 50
 PYTEST_ARGS ?=
 
 .PHONY: venv lint test test-fast demo twins bench clean
@@ -43,7 +44,7 @@ twins: $(STAMP)
 demo: twins
 	$(BIN)/python -m flower_data.manifest check manifests/demo.yaml --data-root $(DEMO_DATA)
 	PATH="$(CURDIR)/$(BIN):$$PATH" DEMO_DATA=$(DEMO_DATA) DEMO_SOUP=$(DEMO_SOUP) DEMO_RUN=$(DEMO_RUN) \
-		DEMO_STEPS=$(DEMO_STEPS) bash pipelines/demo.sh
+		DEMO_STEPS=$(DEMO_STEPS) DEMO_EVAL_EVERY=$(DEMO_EVAL_EVERY) bash pipelines/demo.sh
 
 bench: $(STAMP)
 	for b in benchmarks/*.py; do PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/python $$b || exit 1; done

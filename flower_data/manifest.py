@@ -44,7 +44,7 @@ from flower_data.strict_yaml import StrictLoader, YamlRefused, clip, show
 #: Canonical camera roles (Octo's convention); a manifest maps each to a source key.
 VIEWS: tuple[str, ...] = ("primary", "secondary", "wrist")
 
-_TOP_KEYS = {"name", "chunk_length", "image_size", "action_spaces", "datasets", "seed", "description"}
+_TOP_KEYS = {"name", "chunk_length", "image_size", "action_spaces", "datasets", "seed", "description", "val_fraction"}
 _ENTRY_KEYS = {
     "name",
     "weight",
@@ -58,6 +58,7 @@ _ENTRY_KEYS = {
     "proprio",
     "language",
     "action",
+    "val_fraction",
 }
 _REQUIRED_ENTRY_KEYS = ("name", "weight", "source", "robot_type", "action_space", "control_hz", "images", "language")
 _SOURCE_KEYS = {"format", "path", "split", "options"}
@@ -77,6 +78,8 @@ SEED_LIMIT = 2**32
 CHUNK_RANGE = (1, 256)
 IMAGE_RANGE = (16, 2048)
 MAX_CONTROL_HZ = 1000.0
+#: Share of a dataset's episodes the build holds out for validation (``build.plan.held_out``).
+VAL_FRACTION_RANGE = (0.0, 0.5)
 #: Dimensions of a manifest's action space (the built-ins have 7 to 14).
 DIM_RANGE = (1, 256)
 _VAR_RE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
@@ -132,6 +135,8 @@ class DatasetEntry:
     """Flattened step key (or metadata key) of the instruction."""
     action: str = "action"
     """Flattened step key of the raw action (transforms may read more keys)."""
+    val_fraction: float = 0.0
+    """Share of episodes held out into validation shards (the entry's, else the manifest's, else 0)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -266,7 +271,9 @@ def _parse_source(raw: Any, where: str, env: Mapping[str, str]) -> SourceSpec:
     return SourceSpec(format=fmt, path=path, split=split, options=dict(options), unresolved=missing)
 
 
-def _parse_entry(raw: Any, i: int, file: str, env: Mapping[str, str], spaces: ActionSpaceRegistry) -> dict[str, Any]:
+def _parse_entry(
+    raw: Any, i: int, file: str, env: Mapping[str, str], spaces: ActionSpaceRegistry, val: float
+) -> dict[str, Any]:
     where0 = f"{file}: datasets[{i}]"
     if not isinstance(raw, Mapping):
         raise ManifestError(f"{where0}: each dataset must be a mapping, got {type(raw).__name__}")
@@ -325,6 +332,7 @@ def _parse_entry(raw: Any, i: int, file: str, env: Mapping[str, str], spaces: Ac
         "proprio": proprio,
         "language": _string(raw["language"], where, "language"),
         "action": _string(raw.get("action", "action"), where, "action"),
+        "val_fraction": _number(raw.get("val_fraction", val), where, "val_fraction", *VAL_FRACTION_RANGE),
     }
 
 
@@ -381,7 +389,8 @@ def load_manifest(
     entries_raw = raw.get("datasets")
     if not isinstance(entries_raw, list) or not entries_raw:
         raise ManifestError(f"{file}: field 'datasets' must be a non-empty list of dataset entries")
-    parsed = [_parse_entry(e, i, file, env, spaces) for i, e in enumerate(entries_raw)]
+    val = _number(raw.get("val_fraction", 0.0), file, "val_fraction", *VAL_FRACTION_RANGE)
+    parsed = [_parse_entry(e, i, file, env, spaces, val) for i, e in enumerate(entries_raw)]
     seen: set[str] = set()
     for p in parsed:
         if p["name"].casefold() in seen:

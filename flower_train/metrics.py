@@ -13,6 +13,17 @@ One JSON object per logged step (means over the steps since the previous line, o
     step_time         seconds per optimiser step over the window (rank 0)
     time              wall-clock UNIX time
 
+With run.eval_every, the evaluations on the soup's validation shards (flower_train/evaluate.py) add
+records with ``"split": "val"`` (training records have no ``split``), written after the step they follow:
+
+    step              optimiser steps done when evaluated
+    loss, loss_dataset            rectified-flow loss (fixed noise and times), overall and per dataset
+    action_mse, action_mse_dataset  sampled chunk vs. the stored one: squared error over valid steps and
+                                  dims, normalised units, mean per sample; overall and per dataset
+    samples, samples_dataset      validation samples evaluated
+    eval_time         seconds the evaluation took (they count in the step_time of its window)
+    time              wall-clock UNIX time
+
 The same scalars go to the experiment trackers of run.log_with (`make_trackers`: accelerate's
 tracker objects, handed to `Accelerator(log_with=...)`): tensorboard into RUN/tensorboard, wandb,
 trackio and mlflow under run.tracker_project, the run named after RUN's folder.
@@ -94,8 +105,9 @@ class MetricsWriter:
             self._f = None
 
 
-def read_metrics(path: str | Path) -> list[dict[str, Any]]:
-    """Records of a metrics.jsonl (or of RUN/metrics.jsonl when given a run folder); a torn last line is skipped."""
+def read_metrics(path: str | Path, *, split: str | None = None) -> list[dict[str, Any]]:
+    """Records of a metrics.jsonl (or of RUN/metrics.jsonl when given a run folder); a torn last line is
+    skipped. ``split="train"`` keeps the training records only, ``split="val"`` the validation ones."""
     path = Path(path)
     if path.is_dir():
         path = path / METRICS
@@ -109,6 +121,8 @@ def read_metrics(path: str | Path) -> list[dict[str, Any]]:
                 records.append(json.loads(line))
             except json.JSONDecodeError:
                 continue  # the last line of a killed run
+    if split is not None:
+        records = [r for r in records if r.get("split", "train") == split]
     return records
 
 
@@ -125,20 +139,37 @@ def truncate_metrics(run_dir: str | Path, step: int) -> None:
 
 
 def plot_metrics(records: Iterable[Mapping[str, Any]], out: str | Path, *, title: str = "") -> Path:
-    """Loss (with per-dataset losses thin) over steps, and both learning rates on a log axis."""
+    """Loss (with per-dataset losses thin) over steps, and both learning rates on a log axis; with
+    validation records also the validation loss beside the training loss and a panel of the
+    validation sampled-action error (overall and per dataset)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = list(records)
+    everything = list(records)
+    records = [r for r in everything if r.get("split", "train") == "train"]
+    val = [r for r in everything if r.get("split") == "val"]
     steps = [r["step"] for r in records]
-    fig, (ax_loss, ax_lr) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, height_ratios=(2, 1))
+    if val:
+        fig, (ax_loss, ax_val, ax_lr) = plt.subplots(3, 1, figsize=(8, 8.5), sharex=True, height_ratios=(2, 1.4, 1))
+    else:
+        fig, (ax_loss, ax_lr) = plt.subplots(2, 1, figsize=(8, 6), sharex=True, height_ratios=(2, 1))
     names = sorted({n for r in records for n in r.get("loss_dataset", {})})
     for n in names:
         pts = [(r["step"], r["loss_dataset"][n]) for r in records if n in r.get("loss_dataset", {})]
         ax_loss.plot(*zip(*pts, strict=True), lw=0.8, alpha=0.6, label=n)
     ax_loss.plot(steps, [r["loss"] for r in records], color="black", lw=1.6, label="loss (all)")
+    if val:
+        vs = [r["step"] for r in val]
+        ax_loss.plot(vs, [r["loss"] for r in val], color="red", lw=1.6, marker="o", ms=4, label="validation loss (all)")
+        for n in sorted({n for r in val for n in r["action_mse_dataset"]}):
+            pts = [(r["step"], r["action_mse_dataset"][n]) for r in val if n in r["action_mse_dataset"]]
+            ax_val.plot(*zip(*pts, strict=True), lw=0.8, alpha=0.6, marker=".", label=n)
+        ax_val.plot(vs, [r["action_mse"] for r in val], color="red", lw=1.6, marker="o", ms=4, label="all")
+        ax_val.set_ylabel("validation action MSE\n(sampled, normalised)")
+        ax_val.grid(alpha=0.3)
+        ax_val.legend(fontsize=6, loc="upper right", ncol=2)
     ax_loss.set_ylabel("rectified-flow loss")
     ax_loss.grid(alpha=0.3)
     ax_loss.legend(fontsize=7, loc="upper right")

@@ -49,6 +49,8 @@ RESUMABLE_CHANGES |= {"run.log_with", "run.tracker_project"}  # where the metric
 RESUMABLE_CHANGES |= {"run.verify", "run.stall_timeout_s", "run.cache_dir", "run.cache_limit_bytes"}
 # Where augmentation runs: the same samples and draws, the same pixels (flower_train/augment_device.py).
 RESUMABLE_CHANGES |= {"run.augment_on"}
+# Evaluation on the validation shards: it changes neither the training stream nor its RNG (flower_train/evaluate.py).
+RESUMABLE_CHANGES |= {"run.eval_every", "run.eval_samples"}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -275,8 +277,8 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
 
     from flower_data.soup import load_soup
     from flower_data.streaming import make_loader
+    from flower_train.evaluate import EvaluatingTrainer, make_evaluator
     from flower_train.model.hub import HubUnavailableError
-    from flower_train.trainer import Trainer
 
     check_launcher()  # an FSDP / DeepSpeed launch is refused before anything is written
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -323,7 +325,7 @@ def train(cfg: TrainConfig, *, preset: str, soup_path: str, run_dir: Path, resum
         model = _build_model(cfg, soup)
     except HubUnavailableError as e:  # vlm_weights / tokenizer a hub id out of reach: the user's to fix
         raise ConfigError(str(e)) from None
-    trainer = Trainer(cfg, model, acc)
+    trainer = EvaluatingTrainer(cfg, model, acc, evaluator=make_evaluator(cfg, soup, acc, run_dir))
 
     loader_kwargs: dict[str, Any] = {"batch_size": run.batch_size, "rank": rank, "world_size": world}
     loader_kwargs |= {"num_workers": run.num_workers, "seed": run.seed, "train": True, "cache_dir": run.cache_dir}

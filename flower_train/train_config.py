@@ -177,6 +177,11 @@ class RunConfig:
     """Write RUN/plots/training.png from metrics.jsonl at the end."""
     debug_keys: bool = False
     """Write the sample keys of every batch to RUN/debug/keys_rank<r>.jsonl (tests, data audits)."""
+    eval_every: int = 0
+    """Optimiser steps between evaluations on the soup's validation shards (and one at the end);
+    0 = none. flower_train/evaluate.py; its records go to metrics.jsonl with "split": "val"."""
+    eval_samples: int = 64
+    """Validation samples per dataset in each evaluation: the first of its validation stream (all, if fewer)."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_steps", "log_every", "save_every", "keep_last"):
@@ -184,6 +189,10 @@ class RunConfig:
                 raise ConfigError(f"run.{name} must be >= 1, got {getattr(self, name)}")
         if self.global_batch_size is not None and self.global_batch_size < 1:
             raise ConfigError(f"run.global_batch_size must be >= 1 or None, got {self.global_batch_size}")
+        if self.eval_every < 0 or self.eval_samples < 1:
+            raise ConfigError(
+                f"run.eval_every must be >= 0 and run.eval_samples >= 1, got {self.eval_every}, {self.eval_samples}"
+            )
         if self.stall_timeout_s < 1:
             raise ConfigError(f"run.stall_timeout_s must be >= 1, got {self.stall_timeout_s}")
         if self.cache_limit_bytes is not None and self.cache_limit_bytes < 1:

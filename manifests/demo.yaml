@@ -7,6 +7,9 @@ name: demo
 chunk_length: 20
 image_size: [224, 224]
 seed: 0
+# A fifth of each dataset's episodes (chosen by a hash of dataset and episode: the same in every build)
+# go to validation shards, which pretrain evaluates on (run.eval_every) and make demo predicts from.
+val_fraction: 0.2
 action_spaces:
   joint_pos_6:
     dim: 6

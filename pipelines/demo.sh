@@ -2,10 +2,15 @@
 # The whole journey on one machine, as `make demo` runs it (after writing the twins):
 #   1. start a local Ray head (token authentication on, every server on 127.0.0.1),
 #   2. `ray job submit` the build of manifests/demo.yaml, then stop the head (by its pid),
-#   3. `accelerate launch -m flower_train.pretrain --preset debug` on the soup,
-#   4. print where the soup, report, plots, metrics and final model are.
+#   3. `accelerate launch -m flower_train.pretrain --preset debug` on the soup, evaluating on its
+#      validation shards (the episodes manifests/demo.yaml's val_fraction holds out) every
+#      DEMO_EVAL_EVERY steps,
+#   4. print where the soup, report, plots, metrics and final model are,
+#   5. end with `python -m flower_train.demo_predict`: the final model's predict_action on a held-out
+#      sample (raw units, beside the true actions) and its held-out error against the mean action's.
 # Inputs (environment): DEMO_DATA (twins), DEMO_SOUP (soup output), DEMO_RUN (run folder),
-# DEMO_STEPS (optimiser steps). The venv's bin must be first on PATH (the Makefile does that).
+# DEMO_STEPS (optimiser steps), DEMO_EVAL_EVERY (steps between evaluations). The venv's bin must be
+# first on PATH (the Makefile does that).
 set -euo pipefail
 
 here=$(cd "$(dirname "$0")/.." && pwd)
@@ -17,6 +22,7 @@ data=$(abs "${DEMO_DATA:-data/demo}")
 soup=$(abs "${DEMO_SOUP:-data/soups/demo}")
 run=$(abs "${DEMO_RUN:-runs/demo}")
 steps=${DEMO_STEPS:-300}
+eval_every=${DEMO_EVAL_EVERY:-50}
 
 free_port() { python -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
 gcs=$(free_port)
@@ -63,15 +69,18 @@ trap - EXIT
 echo "== pretraining the debug model for $steps steps"
 rm -rf "$run" # a demo run starts fresh; real runs use --resume auto
 accelerate launch --num_processes 1 --num_machines 1 --mixed_precision no --dynamo_backend no \
-    -m flower_train.pretrain --preset debug --soup "$soup/soup.json" --output "$run" --max-steps "$steps"
+    -m flower_train.pretrain --preset debug --soup "$soup/soup.json" --output "$run" --max-steps "$steps" \
+    --set run.eval_every="$eval_every" --set run.eval_samples=16
 
 cat <<EOF
 
-== demo done
+== demo outputs
 soup index      $soup/soup.json
 build report    $soup/report.md
 plots           $soup/plots/
-metrics         $run/metrics.jsonl
-loss curve      $run/plots/training.png
+metrics         $run/metrics.jsonl (validation records: "split": "val")
+loss curves     $run/plots/training.png (training loss, validation loss and action error)
 final model     $run/final/
 EOF
+
+python -m flower_train.demo_predict --run "$run" --soup "$soup/soup.json"

@@ -12,6 +12,7 @@ statistics, meta and images are re-computed here independently.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 import secrets
@@ -152,29 +153,35 @@ def check_soup(out: Path, twins: Path) -> None:
     ref = _reference(twins)
     for d in soup.datasets:
         good = {i: e for i, e in ref[d.name].items() if not isinstance(e, str)}
+        # The manifest's val_fraction: episodes whose sha256("<dataset>:<episode>") is under the fraction
+        # (else the one of smallest hash) are in the validation shards and not in the statistics.
+        h = {i: int(hashlib.sha256(f"{d.name}:{i}".encode()).hexdigest()[:16], 16) for i in ref[d.name]}
+        val = {i for i in h if h[i] < manifest.dataset(d.name).val_fraction * 2**64} or {min(h, key=h.__getitem__)}
+        held = {i: e for i, e in good.items() if i in val}
+        train = {i: e for i, e in good.items() if i not in val}
         skipped: dict[str, int] = {}
         for e in ref[d.name].values():
             if isinstance(e, str):
                 skipped[e] = skipped.get(e, 0) + 1
         assert dict(d.skipped) == skipped, d.name
         space = soup.action_space(d.action_space)
-        acts = np.concatenate([e.actions.astype(np.float64) for e in good.values()])  # type: ignore[attr-defined]
+        acts = np.concatenate([e.actions.astype(np.float64) for e in train.values()])  # type: ignore[attr-defined]
         st = d.statistics.action
         np.testing.assert_allclose(st.mean, acts.mean(0), rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose(st.std, acts.std(0), rtol=1e-6, atol=1e-9)
         span = acts.max(0) - acts.min(0)
         assert np.all(np.abs(np.asarray(st.q01) - np.quantile(acts, 0.01, axis=0)) <= 1e-3 * span + 1e-9)
         assert np.all(np.abs(np.asarray(st.q99) - np.quantile(acts, 0.99, axis=0)) <= 1e-3 * span + 1e-9)
-        assert d.samples == len(acts) and d.episodes == len(good)
+        assert d.samples == len(acts) and d.episodes == len(train) and d.val_episodes == len(held)
         q01, q99, mask = np.float32(st.q01), np.float32(st.q99), np.asarray(st.mask)
         repeat = np.array([space.kind == "absolute" or i in space.gripper for i in range(space.dim)])
-        count = 0
-        for info in d.shards:
+        count = {"train": 0, "val": 0}
+        for split, info in [("train", i) for i in d.shards] + [("val", i) for i in d.val_shards]:
             n = 0
             for s in read_shard(out / info.name):
                 n += 1
                 ep_i, t = int(s.meta["episode"]), int(s.meta["step"])
-                ep = good[ep_i]
+                ep = (train if split == "train" else held)[ep_i]
                 a = ep.actions.astype(np.float64)  # type: ignore[attr-defined]
                 chunk, valid = ref_chunks(a, soup.chunk_length, repeat)
                 np.testing.assert_allclose(s.actions, ref_normalize(chunk[t], q01, q99, mask), atol=1e-6)
@@ -199,8 +206,8 @@ def check_soup(out: Path, twins: Path) -> None:
                     got = np.asarray(Image.open(io.BytesIO(s.images["primary"])).convert("RGB"), float)
                     assert got.shape == (224, 224, 3) and np.abs(got - want_img).mean() < 8
             assert n == info.samples
-            count += n
-        assert count == d.samples
+            count[split] += n
+        assert count == {"train": d.samples, "val": d.val_samples}
     assert (out / "report.md").is_file() and (out / "plots" / "contact_sheet.png").is_file()
 
 

@@ -37,7 +37,15 @@ from flower_data.build.output import (
     remove_stale,
     remove_temps,
 )
-from flower_data.build.plan import STATE_DIR, BuildContext, BuildError, BuildOptions, BuildTask, plan_tasks
+from flower_data.build.plan import (
+    STATE_DIR,
+    BuildContext,
+    BuildError,
+    BuildOptions,
+    BuildTask,
+    held_out_episodes,
+    plan_tasks,
+)
 from flower_data.build.report import DatasetReport, write_report
 from flower_data.build.stats_pass import stats_task
 from flower_data.build.tally import DatasetTally, check_skips
@@ -126,17 +134,19 @@ def run_build(
         log(f"output: {len(found.foreign)} file(s) this build did not write are left untouched")
     check_writable(out)  # on object storage: credentials, bucket and rights, before any task
     fs.makedirs(out)
-    ctx = BuildContext(manifest=manifest, options=options)
 
     phases: dict[str, float] = {}
     tasks = plan_tasks(manifest, options.max_episodes_per_task)
+    held = held_out_episodes(manifest, tasks)  # validation episodes, fixed before any task runs
+    ctx = BuildContext(manifest=manifest, options=options, held_out=held)
     by_ds: dict[str, list[BuildTask]] = {n: [] for n in names}
     for t in tasks:
         by_ds[t.dataset].append(t)
     log(f"plan: {len(tasks)} tasks, {sum(t.part.num_episodes for t in tasks)} episodes in {len(names)} datasets")
     for n in names:
         eps = sum(t.part.num_episodes for t in by_ds[n])
-        log(f"  {n}: {len(by_ds[n])} tasks, {eps} episodes")
+        val = f" ({len(held[n])} held out for validation)" if n in held else ""
+        log(f"  {n}: {len(by_ds[n])} tasks, {eps} episodes{val}")
         if eps == 0:
             raise BuildError(f"dataset {n!r}: the source {manifest.dataset(n).source.path!r} has no episodes")
 
@@ -157,10 +167,12 @@ def run_build(
 
     plans: list[WritePlan] = []
     for n in names:
-        plans.extend(p for p in assign_shards(ctx, by_ds[n], merged[n]) if p.num_shards > 0)
+        plans.extend(p for p in assign_shards(ctx, by_ds[n], merged[n]) if p.num_shards + p.val_num_shards > 0)
     # Before any shard is written, the shard list names every shard this run may write, so a
     # rerun after a crash knows them for its own (and removes those it does not keep).
-    planned = {n: {s for p in plans if p.task.dataset == n for s in p.shard_names()} for n in names}
+    planned = {
+        n: {s for p in plans if p.task.dataset == n for s in (*p.shard_names(), *p.val_shard_names())} for n in names
+    }
     for n in names:
         clash = sorted(p for p in (fs.join(out, s) for s in planned[n]) if p in found.foreign)
         if clash:
@@ -191,16 +203,17 @@ def run_build(
         space = manifest.action_spaces[entry.action_space]
         mine = [(p, records[i]) for i, p in enumerate(plans) if p.task.dataset == n]
         shards = [ShardInfo.from_dict(s) for _, r in mine for s in r["shards"]]
+        val_shards = [ShardInfo.from_dict(s) for _, r in mine for s in r.get("val_shards", [])]
         samples = sum(s.samples for s in shards)
-        if samples != ds.written_samples:
+        if samples != ds.written_samples or sum(s.samples for s in val_shards) != ds.written_val_samples:
             raise RuntimeError(f"dataset {n!r}: shards hold {samples} samples, the write records {ds.written_samples}")
         assert ds.action is not None and ds.written_episodes is not None
-        # Over the statistics pass's episodes (valid actions and state), which include any the write
-        # pass then dropped for a bad frame: num_trajectories/num_transitions may exceed episodes/samples.
+        # Over the statistics pass's training episodes (valid actions and state), which include any the
+        # write pass then dropped for a bad frame: num_trajectories/num_transitions may exceed episodes/samples.
         statistics = DatasetStatistics.from_running(
             action=ds.action, action_mask=space.norm_mask(), proprio=ds.proprio, num_trajectories=ds.episodes
         )
-        keep = {s.name for s in shards}
+        keep = {s.name for s in (*shards, *val_shards)}
         removed = remove_stale(out, n, keep, found.owned[n] | planned[n], found.foreign)
         if removed:
             log(f"  {n}: removed {len(removed)} stale file(s) from an earlier build")
@@ -221,6 +234,8 @@ def run_build(
                 has_proprio=ds.proprio is not None,
                 proprio_dim=0 if ds.proprio is None else ds.proprio.dim,
                 action_dim=space.dim,
+                val_shards=tuple(val_shards),
+                val_episodes=ds.written_val_episodes,
             )
         )
         hist = np.zeros((space.dim, len(HIST_EDGES) - 1), dtype=np.int64)
@@ -238,8 +253,13 @@ def run_build(
             )
         )
         size = sum(s.bytes for s in shards)
+        val = (
+            f" (+ validation: {ds.written_val_episodes} episodes, {ds.written_val_samples} samples)"
+            if val_shards
+            else ""
+        )
         log(
-            f"{n}: {ds.written_episodes} episodes, {samples} samples, {len(shards)} shards, {size / 1e6:.1f} MB, "
+            f"{n}: {ds.written_episodes} episodes, {samples} samples, {len(shards)} shards, {size / 1e6:.1f} MB{val}, "
             f"skipped {sum(ds.skip_counts().values())} {ds.skip_counts() or ''}".rstrip()
         )
 

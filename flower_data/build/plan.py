@@ -1,6 +1,7 @@
 """What a build is asked to do: the user's options, the tasks of the plan, and what every task shares.
 
     plan_tasks      manifest ──► BuildTask per ReadSlice (one source file / episode range each)
+    held_out_episodes   the plan ──► per dataset, the episodes held out for validation (``held_out``)
 
 Everything a task writes is a pure function of its inputs (skips included: each is decided by the
 input data alone): the shard bytes, the shard names (the driver assigns each task its range of shard
@@ -13,7 +14,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 from flower_data.action_spaces import ActionSpace
@@ -27,6 +29,8 @@ from flower_data.sources import open_source
 BUILD_FORMAT = 5
 #: Folder (under the output) for per-task records: statistics parts and completion records.
 STATE_DIR = "_build"
+#: The split name of the validation shards (``<dataset>/<dataset>-val-<index>.tar``).
+VAL_SPLIT = "val"
 
 
 class BuildError(ValueError):
@@ -88,6 +92,8 @@ class BuildContext:
     """The validated manifest."""
     options: BuildOptions
     """The user's options."""
+    held_out: Mapping[str, frozenset[int]] = field(default_factory=dict)
+    """Dataset -> indices of the episodes that go to validation (``held_out_episodes``); none without."""
 
     def entry(self, dataset: str) -> DatasetEntry:
         return self.manifest.dataset(dataset)
@@ -109,3 +115,31 @@ def plan_tasks(manifest: Manifest, max_episodes: int) -> list[BuildTask]:
         for i, part in enumerate(src.plan(max_episodes)):
             tasks.append(BuildTask(dataset=d.name, ordinal=i, part=part))
     return tasks
+
+
+def held_out(dataset: str, episode: int, fraction: float) -> bool:
+    """Whether episode ``episode`` (its index in the split, the shard key's episode number) of ``dataset``
+    goes to validation: the first 8 bytes of sha256("<dataset>:<episode>"), read as a big-endian
+    integer, are below ``fraction * 2**64``. A pure function of the dataset's name and the episode, so
+    the choice is the same in every build, for any task partitioning, and as the dataset grows."""
+    if fraction <= 0.0:
+        return False
+    h = int.from_bytes(hashlib.sha256(f"{dataset}:{episode}".encode()).digest()[:8], "big")
+    return h < fraction * 2.0**64
+
+
+def held_out_episodes(manifest: Manifest, tasks: Sequence[BuildTask]) -> dict[str, frozenset[int]]:
+    """Per dataset with ``val_fraction`` > 0, the planned episodes that go to validation: those that
+    ``held_out`` picks; where it picks none of a dataset of two or more episodes, the one whose hash
+    is smallest (so every such dataset has validation data: still a pure function of the dataset's
+    episodes, whatever the partitioning)."""
+    out: dict[str, frozenset[int]] = {}
+    for d in manifest.datasets:
+        if d.val_fraction <= 0.0:
+            continue
+        episodes = [i for t in tasks if t.dataset == d.name for i in range(t.part.start, t.part.stop)]
+        chosen = frozenset(i for i in episodes if held_out(d.name, i, d.val_fraction))
+        if not chosen and len(episodes) >= 2:
+            chosen = frozenset({min(episodes, key=lambda i: hashlib.sha256(f"{d.name}:{i}".encode()).digest())})
+        out[d.name] = chosen
+    return out

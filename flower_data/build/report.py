@@ -1,7 +1,8 @@
 """The build report: ``report.md`` and ``plots/`` beside the soup, for a person to check the data at a glance.
 
     report.md                     per dataset: episodes, samples, shards, bytes, skipped (reasons),
-                                  task time; action statistics per dimension; the skip messages
+                                  task time; the validation shards; action statistics per dimension;
+                                  the skip messages
     plots/actions_<dataset>.png   histogram per action dimension of the normalised first action of
                                   every sample (gripper dims show their 0/1 values)
     plots/contact_sheet.png       a few samples per dataset, read back from its first shard: the
@@ -93,6 +94,13 @@ def render_markdown(
             f"| {d.name} | {d.weight:.4f} | {d.action_space} | {d.episodes} | {d.samples} | {len(d.shards)} | "
             f"{_mb(sum(s.bytes for s in d.shards))} | {skipped} | {r.seconds:.1f} | {r.reused_shards} |"
         )
+    held = [d for d in index.datasets if d.val_shards]
+    if held:
+        lines += ["", "## Validation (held-out episodes, not in the mixture nor in the statistics)", ""]
+        lines += ["| dataset | episodes | samples | shards | MB |", "| --- | ---: | ---: | ---: | ---: |"]
+        for d in held:
+            mb = _mb(sum(s.bytes for s in d.val_shards))
+            lines.append(f"| {d.name} | {d.val_episodes} | {d.val_samples} | {len(d.val_shards)} | {mb} |")
     lines += ["", "## Action statistics (after standardisation, raw units)", ""]
     for d in index.datasets:
         space = index.action_space(d.action_space)
@@ -101,8 +109,8 @@ def render_markdown(
             f"### {d.name}",
             "",
             f"Over {d.statistics.num_trajectories} episodes, {d.statistics.num_transitions} transitions: every "
-            "episode whose actions and state are valid (the statistics pass reads no frames, so this includes "
-            "any the write pass dropped for a bad frame).",
+            f"{'training ' if d.val_shards else ''}episode whose actions and state are valid (the statistics pass "
+            "reads no frames, so this includes any the write pass dropped for a bad frame).",
             "",
             "| dim | normalised | min | q01 | mean | std | q99 | max |",
             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",

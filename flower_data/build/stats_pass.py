@@ -11,6 +11,10 @@ write pass (``write_pass``, ``frames``). Consequence: the normalisation statisti
 episodes whose actions and state are valid, including the few a bad frame drops later; their
 actions are fine, so the bounds stay sound, and the shard names and statistics are known before the
 write pass starts. The driver merges the parts of a dataset in plan order (``tally.DatasetTally``).
+
+Episodes held out for validation (``plan.held_out_episodes``, a dataset's ``val_fraction``) are
+checked and kept like the others but left out of the statistics: the normalisation is that of the
+training episodes alone, so nothing of the validation episodes leaks into training.
 """
 
 from __future__ import annotations
@@ -39,14 +43,22 @@ def stats_fingerprint(ctx: BuildContext, task: BuildTask) -> str:
     entry = asdict(ctx.entry(task.dataset))
     entry.pop("weight")
     entry.pop("share")
-    return digest(
-        {
-            "format": BUILD_FORMAT,
-            "entry": entry,
-            "space": ctx.space(task.dataset).to_dict(),
-            "part": task.part.to_dict(),
-        }
-    )
+    fraction = entry.pop("val_fraction")
+    inputs = {
+        "format": BUILD_FORMAT,
+        "entry": entry,
+        "space": ctx.space(task.dataset).to_dict(),
+        "part": task.part.to_dict(),
+    }
+    if fraction > 0:  # only then: a soup without validation keeps the fingerprints (and bytes) it had
+        inputs["held_out"] = task_held_out(ctx, task)
+    return digest(inputs)
+
+
+def task_held_out(ctx: BuildContext, task: BuildTask) -> list[int]:
+    """The episodes of ``task``'s slice that go to validation, in order."""
+    chosen = ctx.held_out.get(task.dataset, frozenset())
+    return [i for i in range(task.part.start, task.part.stop) if i in chosen]
 
 
 def _stats_episodes(ctx: BuildContext, task: BuildTask) -> Iterator[Episode | Skip]:
@@ -105,26 +117,31 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
     entry, space = ctx.entry(task.dataset), ctx.space(task.dataset)
     action = _StatsBlock(RunningStats(space.dim))
     proprio: _StatsBlock | None = None
-    first_proprio = ""  # the episode that set the proprio width
+    width: int | None = None  # the proprio width, set by the first episode with proprio
+    first_proprio = ""  # the episode that set it
     kept: list[list[int]] = []  # [episode index, length]
     skips: list[dict[str, Any]] = []
+    val = set(task_held_out(ctx, task))
     for ep in _stats_episodes(ctx, task):
         if isinstance(ep, Skip):
             skips.append(asdict(ep))
             continue
-        action.add(ep.actions)
         if ep.proprio is not None:
-            if proprio is None:
-                proprio = _StatsBlock(RunningStats(ep.proprio.shape[1]))
-                first_proprio = ep.episode_id
-            elif ep.proprio.shape[1] != proprio.stats.dim:
+            if width is None:
+                width, first_proprio = int(ep.proprio.shape[1]), ep.episode_id
+            elif ep.proprio.shape[1] != width:
                 raise BuildError(
                     f"dataset {task.dataset!r}, episode {ep.episode_id}, field {entry.proprio!r}: proprio has "
-                    f"{ep.proprio.shape[1]} dims, episode {first_proprio} of the same task {proprio.stats.dim}; "
+                    f"{ep.proprio.shape[1]} dims, episode {first_proprio} of the same task {width}; "
                     "a dataset's proprio must have one width (map it with a transform)"
                 )
-            proprio.add(ep.proprio)
         kept.append([ep.index, ep.length])
+        if ep.index in val:
+            continue  # checked and kept for the validation shards; not in the statistics
+        action.add(ep.actions)
+        if ep.proprio is not None:
+            proprio = proprio or _StatsBlock(RunningStats(ep.proprio.shape[1]))
+            proprio.add(ep.proprio)
     part = {
         "fingerprint": fp,
         "task_id": task.task_id,
@@ -135,5 +152,7 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
         "episodes": kept,
         "skips": skips,
     }
+    if entry.val_fraction > 0:
+        part["held_out"] = [i for i, _ in kept if i in val]  # kept episodes that go to validation
     write_json_atomic(cache, part)
     return part

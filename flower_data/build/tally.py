@@ -2,7 +2,8 @@
 
     DatasetTally.add          statistics parts of a dataset, in plan order ──► merged RunningStats,
                               kept episodes per task, skips (an exact, order-fixed merge)
-    DatasetTally.add_written  write records, in any order ──► episodes and samples written, their skips
+    DatasetTally.add_written  write records, in any order ──► episodes and samples written (training
+                              and validation shards apart), their skips
     check_skips               the skip policy, after each pass
 
 Not to be confused with ``stats.DatasetStatistics``: the finished statistics soup.json records,
@@ -31,9 +32,11 @@ class DatasetTally:
     proprio: RunningStats | None = None
     """Merged proprio statistics, None where the dataset has none."""
     episodes: int = 0
-    """Episodes the statistics pass kept (the statistics' ``num_trajectories``)."""
+    """Training episodes the statistics pass kept (the statistics' ``num_trajectories``)."""
     samples: int = 0
-    """Samples (= transitions) the statistics pass kept (the statistics' ``num_transitions``)."""
+    """Training samples (= transitions) the statistics pass kept (the statistics' ``num_transitions``)."""
+    val_episodes: int = 0
+    """Episodes the statistics pass kept that are held out for validation (not in the statistics)."""
     task_episodes: dict[int, list[list[int]]] = field(default_factory=dict)
     """Task ordinal -> [episode index, length] of every episode the statistics pass kept."""
     task_skips: dict[int, list[Skip]] = field(default_factory=dict)
@@ -42,6 +45,10 @@ class DatasetTally:
     """Episodes in the shards (None before the write pass)."""
     written_samples: int | None = None
     """Samples in the shards (None before the write pass)."""
+    written_val_episodes: int = 0
+    """Episodes in the validation shards."""
+    written_val_samples: int = 0
+    """Samples in the validation shards."""
 
     def add(self, ordinal: int, part: Mapping[str, Any]) -> None:
         """Merge the next part; callers add parts in plan order so the floating-point result is fixed."""
@@ -55,8 +62,10 @@ class DatasetTally:
                     f"{self.proprio.dim} in the tasks before it; a dataset's proprio must have one width"
                 )
             self.proprio = p if self.proprio is None else self.proprio.merge(p)
-        self.episodes += len(part["episodes"])
-        self.samples += sum(length for _, length in part["episodes"])
+        val = set(part.get("held_out", ()))
+        self.episodes += sum(1 for i, _ in part["episodes"] if i not in val)
+        self.samples += sum(length for i, length in part["episodes"] if i not in val)
+        self.val_episodes += len(val)
         self.task_episodes[ordinal] = [[int(i), int(n)] for i, n in part["episodes"]]
         self.task_skips[ordinal] = [Skip(**s) for s in part["skips"]]
 
@@ -64,6 +73,8 @@ class DatasetTally:
         """Count one write task's record (any order): its episodes, samples and its own skips."""
         self.written_episodes = (self.written_episodes or 0) + int(record["episodes"])
         self.written_samples = (self.written_samples or 0) + int(record["samples"])
+        self.written_val_episodes += int(record.get("val_episodes", 0))
+        self.written_val_samples += int(record.get("val_samples", 0))
         skips = self.task_skips.setdefault(ordinal, []) + [Skip(**s) for s in record["skips"]]
         self.task_skips[ordinal] = sorted(skips, key=lambda s: s.index)
 
@@ -74,7 +85,8 @@ class DatasetTally:
 
     @property
     def usable_episodes(self) -> int:
-        """Episodes that made it so far: into the shards after the write pass, else past the statistics pass."""
+        """Training episodes that made it so far: into the shards after the write pass, else past the
+        statistics pass (validation episodes do not count: a dataset needs some to train on)."""
         return self.episodes if self.written_episodes is None else self.written_episodes
 
     def skip_counts(self) -> dict[str, int]:
@@ -88,6 +100,11 @@ def check_skips(tallies: Sequence[DatasetTally], *, strict: bool) -> None:
     """Fail on an all-bad dataset always, and on any skip with ``strict``; messages name the dataset.
     Called after the statistics pass and again after the write pass (which adds its own skips)."""
     for ds in tallies:
+        if ds.usable_episodes == 0 and ds.val_episodes:
+            raise BuildError(
+                f"dataset {ds.dataset!r}: every usable episode ({ds.val_episodes}) is held out for validation; "
+                "lower its val_fraction (manifest) so some are left for training"
+            )
         if ds.usable_episodes == 0:
             counts = ds.skip_counts()
             first = f"; first: {ds.skips[0].message()}" if ds.skips else ""

@@ -11,6 +11,11 @@ declares, makes its episode a ``Skip`` (``undecodable_image``, naming dataset, e
 step), as does any other check that needs the image fields (an absent image field, a frame count
 that differs from the action count). An episode is decided as a whole before any of its samples goes
 into a shard, so a shard never holds part of a skipped episode.
+
+Episodes held out for validation (``plan.held_out_episodes``) go, whole, into the task's validation
+shards (``<dataset>/<dataset>-val-<index>.tar``, their own range of indices), never into a training
+shard; without any (``val_fraction`` 0) a task's plan, fingerprint and bytes are what they were
+before validation shards existed.
 """
 
 from __future__ import annotations
@@ -27,9 +32,9 @@ from flower_data import fs
 from flower_data.atomic import write_json_atomic
 from flower_data.build.frames import declared_frame_sizes, encode_frames
 from flower_data.build.output import read_json
-from flower_data.build.plan import STATE_DIR, BuildContext, BuildTask, digest
+from flower_data.build.plan import STATE_DIR, VAL_SPLIT, BuildContext, BuildError, BuildTask, digest
 from flower_data.build.reading import read_keys, task_source
-from flower_data.build.stats_pass import stats_fingerprint
+from flower_data.build.stats_pass import stats_fingerprint, task_held_out
 from flower_data.build.tally import DatasetTally
 from flower_data.chunking import chunk_actions
 from flower_data.episode import Episode, EpisodeError, Skip
@@ -40,6 +45,8 @@ from flower_data.stats import ArrayStats, RunningStats
 
 #: Bins of the per-dimension histograms of normalised actions in the report.
 HIST_EDGES = np.linspace(-1.0, 1.0, 41)
+#: Seed word of the sample order within a task's validation shards.
+_TAG_VAL = 0x76616C
 
 
 def norm_bounds(stats: RunningStats, mask: np.ndarray) -> dict[str, list[Any]]:
@@ -66,11 +73,28 @@ class WritePlan:
     """q01, q99, mask of the proprio, or None."""
     fingerprint: str
     """Digest of all inputs of the task's output bytes."""
+    held_out: frozenset[int] = frozenset()
+    """Indices of ``episodes`` that go to the validation shards."""
+    val_first_shard: int = 0
+    """Global index (within the dataset) of the task's first validation shard."""
+    val_num_shards: int = 0
+    """Validation shard indices reserved for it: ceil(validation samples / shard_size)."""
 
     @property
     def samples(self) -> int:
-        """Samples the statistics pass counted: the most the write pass can produce."""
-        return sum(n for _, n in self.episodes)
+        """Training samples the statistics pass counted: the most the write pass can produce."""
+        return sum(n for i, n in self.episodes if i not in self.held_out)
+
+    @property
+    def val_samples(self) -> int:
+        """Validation samples the statistics pass counted."""
+        return sum(n for i, n in self.episodes if i in self.held_out)
+
+    def val_shard_names(self, count: int | None = None) -> list[str]:
+        """Names of the first ``count`` (default all) of the task's validation shard indices."""
+        k = self.val_num_shards if count is None else count
+        assert 0 <= k <= self.val_num_shards
+        return [shard_name(self.task.dataset, VAL_SPLIT, self.val_first_shard + i) for i in range(k)]
 
     def shard_names(self, count: int | None = None) -> list[str]:
         """Names of the first ``count`` (default all) of the task's shard indices."""
@@ -88,27 +112,36 @@ def assign_shards(ctx: BuildContext, tasks: Sequence[BuildTask], ds: DatasetTall
     proprio_norm = norm_bounds(ds.proprio, np.ones(ds.proprio.dim, dtype=bool)) if ds.proprio is not None else None
     o = ctx.options
     plans: list[WritePlan] = []
-    next_shard = 0
+    next_shard = next_val = 0
+    fraction = ctx.entry(ds.dataset).val_fraction
     for t in sorted(tasks, key=lambda t: t.ordinal):
+        if fraction > 0 and t.part.split == VAL_SPLIT:
+            raise BuildError(
+                f"dataset {ds.dataset!r}: its source split is named {VAL_SPLIT!r}, the name of the validation "
+                "shards a val_fraction > 0 writes; set val_fraction 0 (the split is validation data already)"
+            )
         episodes = tuple((int(i), int(n)) for i, n in ds.task_episodes[t.ordinal])
-        k = math.ceil(sum(n for _, n in episodes) / o.shard_size)
-        fp = digest(
-            {
-                "stats": stats_fingerprint(ctx, t),
-                "first_shard": next_shard,
-                "num_shards": k,
-                "episodes": episodes,
-                "action_norm": action_norm,
-                "proprio_norm": proprio_norm,
-                "chunk_length": ctx.manifest.chunk_length,
-                "image_size": list(ctx.manifest.image_size),
-                "jpeg_quality": o.jpeg_quality,
-                "shard_size": o.shard_size,
-                "seed": o.seed,
-                "robot_type": ctx.entry(t.dataset).robot_type,
-                "control_hz": ctx.entry(t.dataset).control_hz,
-            }
-        )
+        val = frozenset(task_held_out(ctx, t)) & {i for i, _ in episodes}
+        k = math.ceil(sum(n for i, n in episodes if i not in val) / o.shard_size)
+        kv = math.ceil(sum(n for i, n in episodes if i in val) / o.shard_size)
+        inputs: dict[str, Any] = {
+            "stats": stats_fingerprint(ctx, t),
+            "first_shard": next_shard,
+            "num_shards": k,
+            "episodes": episodes,
+            "action_norm": action_norm,
+            "proprio_norm": proprio_norm,
+            "chunk_length": ctx.manifest.chunk_length,
+            "image_size": list(ctx.manifest.image_size),
+            "jpeg_quality": o.jpeg_quality,
+            "shard_size": o.shard_size,
+            "seed": o.seed,
+            "robot_type": ctx.entry(t.dataset).robot_type,
+            "control_hz": ctx.entry(t.dataset).control_hz,
+        }
+        if fraction > 0:  # only then, so that a soup without validation keeps its fingerprints
+            inputs |= {"held_out": sorted(val), "val_first_shard": next_val, "val_num_shards": kv}
+        fp = digest(inputs)
         plans.append(
             WritePlan(
                 task=t,
@@ -118,9 +151,13 @@ def assign_shards(ctx: BuildContext, tasks: Sequence[BuildTask], ds: DatasetTall
                 action_norm=action_norm,
                 proprio_norm=proprio_norm,
                 fingerprint=fp,
+                held_out=val,
+                val_first_shard=next_val,
+                val_num_shards=kv,
             )
         )
         next_shard += k
+        next_val += kv
     return plans
 
 
@@ -148,7 +185,7 @@ def finished_record(output: str, plan: WritePlan) -> dict[str, Any] | None:
     rec = read_json(record_path(output, plan.task))
     if not isinstance(rec, dict) or rec.get("fingerprint") != plan.fingerprint:
         return None
-    for s in rec["shards"]:
+    for s in [*rec["shards"], *rec.get("val_shards", [])]:
         if not shard_verifies(fs.join(output, s["name"]), ShardInfo.from_dict(s)):
             return None
     return rec
@@ -205,6 +242,21 @@ def sample_order(seed: int, dataset: str, ordinal: int, n: int) -> np.ndarray:
     return rng.permutation(n)
 
 
+def val_sample_order(seed: int, dataset: str, ordinal: int, n: int) -> np.ndarray:
+    """The seeded permutation of a task's validation samples (another stream than ``sample_order``'s)."""
+    rng = np.random.default_rng([seed, zlib.crc32(dataset.encode()), ordinal, _TAG_VAL])
+    return rng.permutation(n)
+
+
+def _write_shards(out: str, names: list[str], samples: list[ShardSample], order: np.ndarray) -> list[dict[str, Any]]:
+    """``samples`` in ``order``, split evenly over the shards ``names``; their ShardInfo records."""
+    shards: list[dict[str, Any]] = []
+    for name, idx in zip(names, np.array_split(order, len(names)) if names else [], strict=True):
+        info = write_shard(fs.join(out, name), (samples[i] for i in idx), name=name)
+        shards.append(info.to_dict())
+    return shards
+
+
 def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
     """Write the task's shards and its completion record; reuse an earlier run's if they verify.
 
@@ -221,6 +273,8 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
     declared = declared_frame_sizes(src, entry)
     lengths = dict(plan.episodes)
     samples: list[ShardSample] = []
+    val_samples: list[ShardSample] = []  # of the episodes held out for validation
+    val_episodes = 0
     skips: list[Skip] = []
     hist = np.zeros((space.dim, len(HIST_EDGES) - 1), dtype=np.int64)
     seen: list[int] = []
@@ -246,7 +300,11 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
         first = np.clip(np.stack([s.actions[0] for s in new]), -1.0, 1.0)
         for d in range(hist.shape[0]):
             hist[d] += np.histogram(first[:, d], bins=HIST_EDGES)[0]
-        samples.extend(new)
+        if raw.index in plan.held_out:
+            val_samples.extend(new)
+            val_episodes += 1
+        else:
+            samples.extend(new)
     if seen != [i for i, _ in plan.episodes]:
         raise RuntimeError(
             f"{task.part.label()}: the write pass read episodes {seen}, the statistics pass kept {list(lengths)}"
@@ -254,19 +312,21 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
     # Fewer samples than planned (skips) fill fewer shards: the first ceil(n / shard_size) of the range.
     k = math.ceil(len(samples) / ctx.options.shard_size)
     order = sample_order(ctx.options.seed, task.dataset, task.ordinal, len(samples))
-    shards: list[dict[str, Any]] = []
-    for name, idx in zip(plan.shard_names(k), np.array_split(order, k) if k else [], strict=True):
-        info = write_shard(fs.join(out, name), (samples[i] for i in idx), name=name)
-        shards.append(info.to_dict())
+    shards = _write_shards(out, plan.shard_names(k), samples, order)
     rec = {
         "fingerprint": plan.fingerprint,
         "task_id": task.task_id,
         "dataset": task.dataset,
-        "episodes": len(plan.episodes) - len(skips),
+        "episodes": len(plan.episodes) - len(skips) - val_episodes,
         "samples": len(samples),
         "shards": shards,
         "skips": [asdict(s) for s in skips],
         "hist": hist.tolist(),
     }
+    if entry.val_fraction > 0:
+        kv = math.ceil(len(val_samples) / ctx.options.shard_size)
+        order = val_sample_order(ctx.options.seed, task.dataset, task.ordinal, len(val_samples))
+        rec["val_shards"] = _write_shards(out, plan.val_shard_names(kv), val_samples, order)
+        rec |= {"val_episodes": val_episodes, "val_samples": len(val_samples)}
     write_json_atomic(record_path(out, task), rec)
     return {**rec, "reused": False}
