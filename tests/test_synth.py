@@ -137,3 +137,46 @@ def test_cli_writes_selected_twins(tmp_path: Path) -> None:
         synth.main(["--out", str(tmp_path), "--episodes", "2", "--only", "real_kitchen_lang"], echo=lines.append) == 0
     )
     assert (tmp_path / "real_kitchen_lang.zarr").is_dir() and len(lines) == 1
+
+
+#: Per twin, the action dims a task moves (raw units, per step), as its generator writes them.
+TASK_DIMS = {
+    "bridge_dataset": lambda s: s["action"][1:-1, :6],
+    "fractal20220817_data": lambda s: np.concatenate([s["action/world_vector"], s["action/rotation_delta"]], axis=1),
+    "cmu_play_fusion": lambda s: s["action"][:, :3],
+    "dobbe": lambda s: s["action"][:-1, :6],
+    "droid": lambda s: s["action_dict/joint_position"],
+    "libero_10_no_noops": lambda s: s["action"][:, :6],
+    "libero_goal_no_noops": lambda s: s["action"][:, :6],
+    "real_kitchen_lang": lambda s: s["action"][:, :7],
+    "so100_pickplace": lambda s: s["action"][:, :5],
+}
+
+
+@pytest.mark.parametrize("name", sorted(TASK_DIMS))
+def test_the_task_decides_most_of_the_motion(name: str) -> None:
+    """Episodes take turns between two tasks; on every dim the two tasks' mean actions lie more than
+    two within-task standard deviations apart (what a policy reading the task can predict and the
+    dataset's mean action cannot), for any seed."""
+    for seed in (0, 4):
+        eps = synth.generate(name, 8, seed=seed)
+        by_task = [[np.asarray(TASK_DIMS[name](ep.steps), np.float64) for ep in eps[k::2]] for k in (0, 1)]
+        means = [np.concatenate(a).mean(0) for a in by_task]
+        within = np.sqrt(np.mean([np.concatenate(a).var(0) for a in by_task], axis=0))
+        assert (np.abs(means[0] - means[1]) > 2 * within).all(), (seed, np.abs(means[0] - means[1]) / within)
+
+
+def test_tasks_repeat_with_their_instruction_scene_and_grasp() -> None:
+    eps = synth.generate("so100_pickplace", 6, seed=1)
+    tasks = [str(ep.steps["task"][0]) for ep in eps]
+    assert tasks[0::2] == [tasks[0]] * 3 and tasks[1::2] == [tasks[1]] * 3 and tasks[0] != tasks[1]
+    front = "observation.images.front"
+    n = min(ep.length for ep in eps)
+    same = np.abs(eps[0].steps[front][:n].astype(int) - eps[2].steps[front][:n]).mean()
+    other = np.abs(eps[0].steps[front][:n].astype(int) - eps[1].steps[front][:n]).mean()
+    assert same < 6 and other > 4 * same  # a task's scene: alike but for the light; another task's: not
+    # A grasp (pick) closes the gripper for most of the episode; a push leaves it open.
+    assert all((ep.steps["observation.state"][:, 5] < 0.05).mean() > 0.5 for ep in eps[0::2])
+    assert all((ep.steps["observation.state"][:, 5] > 0.95).all() for ep in eps[1::2])
+    bridge = synth.generate("bridge_dataset", 4, seed=0)
+    assert [str(ep.steps["language_instruction"][0]) for ep in bridge][3] == ""  # missing, the task still done

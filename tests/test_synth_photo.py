@@ -46,7 +46,7 @@ def test_photo_twin_keeps_the_values_and_changes_only_the_images() -> None:
 def test_default_images_are_still_the_gradients() -> None:
     synth.generate("dobbe", 1, seed=0, images="photo")  # the style does not stick
     ep = synth.generate("dobbe", 2, seed=0)[1]
-    want = values.frames(ep.length, 256, 256, episode=1, view=3)
+    want = values.frames(ep.length, 256, 256, episode=1, view=3, task=1)  # episode 1 performs task 1
     np.testing.assert_array_equal(ep.steps["observation/wrist_image"], want)
     assert photo.active_seed() is None
     with pytest.raises(ValueError, match="image style"):

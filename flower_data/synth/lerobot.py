@@ -13,10 +13,11 @@ episode, with ``stats/...`` columns too), ``meta/stats.json``, ``data/chunk-XXX/
 with PyAV: H.264 (libx264) by default, AV1 (libsvtav1, LeRobot's default codec) on request, keyframe
 every 2 frames and yuv420p as LeRobot encodes.
 
-Values: joints in degrees around a home pose with a smooth walk, the gripper an opening in [0, 1]
-(1 = open, the soup's gripper convention; a real SO-100 records 0..100, see
-docs/adding_an_embodiment.md); ``action[t]`` is the next state plus a little leader/follower noise;
-``timestamp = frame_index / fps``; one task per episode, cycling through ``TASKS``.
+Values: joints in degrees, the home pose moved 15 degrees along the task's direction
+(``flower_data.synth.tasks``) plus the episode's offset and a slow wobble; the gripper an opening in
+[0, 1] (1 = open, the soup's gripper convention; a real SO-100 records 0..100, see
+docs/adding_an_embodiment.md), closed through a grasp; ``action[t]`` is the next state plus a little
+leader/follower noise; ``timestamp = frame_index / fps``; one task per episode, cycling through ``TASKS``.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from flower_data.synth.values import frames, gripper_open_profile, smooth_walk
+from flower_data.synth.tasks import grasps, motion, pattern, task_gripper, task_of
+from flower_data.synth.values import frames
 
 LEROBOT = "so100_pickplace"
 FPS = 30
@@ -42,7 +44,6 @@ HOME_DEG = np.array([0.0, -95.0, 90.0, 65.0, 0.0])
 TASKS = (
     "pick up the red cube and put it in the bin",
     "push the cube to the left edge",
-    "stack the green block on the blue block",
 )
 #: Codec name in info.json -> (PyAV encoder, its options).
 ENCODERS: dict[str, tuple[str, dict[str, str]]] = {
@@ -57,17 +58,18 @@ def lerobot_episode(
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Steps keyed as the reader yields them (feature names, ``task``); ``first_index`` is the global
     index of the episode's first frame (the ``index`` column); ``hw`` the cameras' (height, width)."""
-    joints = HOME_DEG + rng.normal(0.0, 4.0, 5) + smooth_walk(rng, n + 1, 5, 0.8)
-    q = np.concatenate([joints, gripper_open_profile(rng, n + 1)[:, None]], axis=1)
+    k = task_of(i, TASKS)
+    task = TASKS[k]
+    joints = HOME_DEG + 15.0 * motion(rng, pattern(k, len(TASKS), 5), n + 1, keep=0.95)
+    q = np.concatenate([joints, task_gripper(rng, n + 1, grasps(task))[:, None]], axis=1)
     action = q[1:] + np.concatenate([rng.normal(0.0, 0.2, (n, 5)), np.zeros((n, 1))], axis=1)
-    task = TASKS[i % len(TASKS)]
     h, w = hw
     t = np.arange(n)
     steps: dict[str, np.ndarray] = {
         "action": action.astype(np.float32),
         "observation.state": q[:n].astype(np.float32),
-        CAMERAS[0]: frames(n, h, w, episode=i, view=0),
-        CAMERAS[1]: frames(n, h, w, episode=i, view=3),
+        CAMERAS[0]: frames(n, h, w, episode=i, view=0, task=k),
+        CAMERAS[1]: frames(n, h, w, episode=i, view=3, task=k),
         "timestamp": (t / FPS).astype(np.float32)[:, None],
         "frame_index": t.astype(np.int64)[:, None],
         "episode_index": np.full((n, 1), i, np.int64),

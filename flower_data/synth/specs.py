@@ -174,16 +174,19 @@ RLDS_SPECS: dict[str, RldsSpec] = {
     ),
 }
 
-#: Instructions the generators cycle through ("" = a missing instruction, as releases have).
+#: The tasks of each twin, by instruction: episode i performs task i % len (``tasks.task_of``), so
+#: every task repeats and a held-out episode's task has training episodes too; the task decides
+#: most of the motion (``flower_data.synth.tasks``). Bridge also leaves every fourth instruction
+#: empty (a missing instruction, as releases have) while the robot still performs the task.
 INSTRUCTIONS = {
-    "bridge_dataset": ["put the spoon in the pot", "open the microwave", "move the red block to the left", ""],
+    "bridge_dataset": ["put the spoon in the pot", "open the microwave"],
     "fractal20220817_data": ["pick rxbar chocolate from bottom drawer and place on counter", "open middle drawer"],
-    "cmu_play_fusion": ["pick up the pan and place it on the grill", "open the toaster", "put the cup in the sink"],
-    "dobbe": ["open the door", "pick up the bag", "close the drawer"],
-    "droid": ["put the marker in the cup", "close the laptop", "wipe the table with the towel"],
+    "cmu_play_fusion": ["pick up the pan and place it on the grill", "open the toaster"],
+    "dobbe": ["pick up the bag", "open the door"],
+    "droid": ["put the marker in the cup", "close the laptop"],
     "libero_10_no_noops": [
         "put both the alphabet soup and the tomato sauce in the basket",
         "turn on the stove and put the moka pot on it",
     ],
-    "libero_goal_no_noops": ["open the middle drawer of the cabinet", "put the bowl on the plate"],
+    "libero_goal_no_noops": ["put the bowl on the plate", "open the middle drawer of the cabinet"],
 }
