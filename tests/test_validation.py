@@ -145,7 +145,8 @@ def test_held_out_is_the_sha256_rule() -> None:
 
 def test_validation_episodes_are_held_out_whole_and_never_trained_on(val_soup: SoupIndex) -> None:
     for d, n, fraction in ((val_soup.datasets[0], A_EPISODES, 0.3), (val_soup.datasets[1], B_EPISODES, 0.25)):
-        src = FAKE_DATA[next(p for p in FAKE_DATA if p.endswith("src_a" if d.name == "arm_a" else "src_b"))]
+        # This soup's own sources (FAKE_DATA also holds other tests' sources named src_a/src_b).
+        src = FAKE_DATA[str(Path(val_soup.location).parent / ("src_a" if d.name == "arm_a" else "src_b"))]
         skipped = set(BAD_A) if d.name == "arm_a" else set()
         want_val = expected_held_out(d.name, n, fraction) - skipped
         train, val = shard_episodes(val_soup, d.name, "train"), shard_episodes(val_soup, d.name, "val")
