@@ -61,8 +61,18 @@ EOF
 done
 
 echo "== ray job submit: build the demo soup"
-ray job submit --address "http://127.0.0.1:$dash" --working-dir . -- \
-    python pipelines/build_soup.py --manifest manifests/demo.yaml --data-root "$data" --output "$soup"
+# A head that has just come up may not have registered its job agent yet ("No available agent to
+# submit job"): that refusal comes before any job exists, so the submission is simply repeated.
+for attempt in 1 2 3 4 5; do
+    status=0
+    ray job submit --address "http://127.0.0.1:$dash" --working-dir . -- \
+        python pipelines/build_soup.py --manifest manifests/demo.yaml --data-root "$data" --output "$soup" \
+        2>&1 | tee "$ray_tmp/submit.log" || status=$?
+    [ "$status" -eq 0 ] && break
+    if [ "$attempt" -eq 5 ] || ! grep -q "No available agent" "$ray_tmp/submit.log"; then exit "$status"; fi
+    echo "== the head's job agent is not up yet; submitting again in 5 s"
+    sleep 5
+done
 stop_head
 trap - EXIT
 

@@ -106,7 +106,12 @@ def job_soup(demo_twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
         cmd = [str(BIN / "ray"), "job", "submit", "--address", url, "--working-dir", "."]
         cmd += ["--", "python", "pipelines/build_soup.py", "--manifest", "manifests/demo.yaml"]
         cmd += ["--data-root", str(demo_twins), "--output", str(out), *BUILD_ARGS]
-        job = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+        for attempt in range(5):
+            job = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+            # A head that just came up may not have its job agent yet: refused before any job exists.
+            if job.returncode == 0 or "No available agent" not in job.stdout + job.stderr or attempt == 4:
+                break
+            time.sleep(5)
         assert job.returncode == 0, job.stdout[-4000:] + job.stderr[-4000:]
         assert "succeeded" in job.stdout + job.stderr
         assert "soup index:" in job.stdout

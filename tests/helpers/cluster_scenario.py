@@ -113,8 +113,13 @@ def main(twins: str, workdir: str, build_args: list[str]) -> dict[str, Any]:
         cmd += ["--", "python", "pipelines/build_soup.py", "--manifest", "manifests/demo.yaml"]
         cmd += ["--data-root", "s3://flower/cluster/twins", "--output", "s3://flower/cluster/soup"]
         cmd += ["--task-resource", "flower_build=1", *build_args]
-        job = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
-        log = job.stdout + job.stderr
+        for attempt in range(5):
+            job = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
+            log = job.stdout + job.stderr
+            # A head that just came up may not have its job agent yet: refused before any job exists.
+            if job.returncode == 0 or "No available agent" not in log or attempt == 4:
+                break
+            time.sleep(5)
 
         code = (
             "import json, sys; from ray.util.state import list_tasks; "
