@@ -1,7 +1,17 @@
-"""`python -m flower_train.serve`: flower_train/serve/server.py's command line."""
+"""`python -m flower_train.serve`: flower_train/serve/server.py's command line.
 
+The process ends with ``os._exit`` once the server has closed its socket and the streams are
+flushed: after a SIGTERM, interpreter finalization with the (daemon) connection threads and torch's
+native thread pools still alive could abort in C++ ("terminate called without an active
+exception", exit -6) instead of exiting 0.
+"""
+
+import os
 import sys
 
 from flower_train.serve.server import main
 
-sys.exit(main())
+code = main()
+sys.stdout.flush()
+sys.stderr.flush()
+os._exit(code)
