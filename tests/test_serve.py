@@ -313,7 +313,38 @@ def test_command_line_server(checkpoint: Path, policy: FlowerPolicy, tmp_path: P
                 c.predict_action(FRAME, "t", dataset="nope")
             assert c.predict_action(FRAME, "open the drawer", dataset="ds_b", seed=11).shape == got.shape
         os.kill(proc.pid, signal.SIGTERM)
+        code = proc.wait(timeout=20)
+        assert code == 0, f"exit {code}: " + (tmp_path / "serve.log").read_text()[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        log.close()
+
+
+_RETURNS = """
+import sys
+from flower_train.serve.server import main
+code = main(sys.argv[1:])
+print("main returned", code, flush=True)
+"""
+
+
+def test_sigterm_makes_main_return_zero(checkpoint: Path, tmp_path: Path) -> None:
+    """SIGTERM ends serve_forever and main() *returns* 0, so `python -m flower_train.serve` reaches
+    its os._exit; a SystemExit escaping main() meant interpreter finalization with live daemon
+    threads, which under load aborted in C++ (exit -6)."""
+    args = ["--checkpoint", str(checkpoint), "--host", "127.0.0.1", "--port", "0", "--no-warmup"]
+    log = open(tmp_path / "serve.log", "w+")  # noqa: SIM115 (closed below)
+    proc = subprocess.Popen([sys.executable, "-c", _RETURNS, *args], cwd=ph.REPO, env=ph.env(), stdout=log, stderr=log)
+    try:
+        deadline = time.monotonic() + 120
+        while "listening on" not in (tmp_path / "serve.log").read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "serve.log").read_text()
+            time.sleep(0.1)
+        os.kill(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
+        assert "main returned 0" in (tmp_path / "serve.log").read_text()
     finally:
         if proc.poll() is None:
             proc.kill()

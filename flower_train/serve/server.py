@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     def stop(signum: int, frame: Any) -> None:
-        raise SystemExit(0)
+        raise _Stop  # caught below: main() returns 0 (a SystemExit would skip the caller's os._exit)
 
     signal.signal(signal.SIGTERM, stop)
     host = f"[{args.host}]" if ":" in args.host else args.host
@@ -325,8 +325,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         server.serve_forever(poll_interval=0.2)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, _Stop):
         pass
     finally:
         server.server_close()
     return 0
+
+
+class _Stop(Exception):
+    """Raised by the SIGTERM handler inside serve_forever."""
