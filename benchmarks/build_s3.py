@@ -5,14 +5,17 @@ the twin once into a fresh local folder and once into a fresh ``s3://`` prefix, 
 (local first in odd rounds, S3 first in even ones), so a change in the machine's load hits both
 sides. The clock covers the whole ``run_build``: both passes, shards (uploaded by the tasks
 themselves), records, soup.json, statistics, report and plots. Before the first round one untimed
-local build warms the process (TensorFlow, the source). Per build: wall seconds, CPU seconds of this
+local build warms the process (TensorFlow, the source) and one untimed S3 build the server. Per build: wall seconds, CPU seconds of this
 process and of its tasks (with ``--ray``, the workers' task CPU added) and of the S3 server, per sample. The
 ratio is local wall / S3 wall (S3 throughput relative to local; target >= 0.9), the median of the
 per-round ratios. Every S3 build is checked to equal the local one byte for byte (report.md aside).
 
-    python benchmarks/build_s3.py --episodes 60 --rounds 3 --json benchmarks/out/build_s3.json
+    python benchmarks/build_s3.py --episodes 180 --rounds 3 --json benchmarks/out/build_s3.json
 
-``--ray N`` runs the tasks on a local Ray with N CPUs instead.
+The tasks run on a local Ray with all the machine's CPUs, as ``build_soup`` runs them (``--ray N``
+for N CPUs; ``--ray 0`` runs them serially in this process, where nothing overlaps a task's uploads
+and the ratio shows the store's latency rather than its throughput). The S3 server runs on the
+same CPUs as the build, so on a small machine its own CPU time bounds the ratio.
 """
 
 from __future__ import annotations
@@ -85,11 +88,9 @@ def one_build(manifest_path: Path, out: str, executor: Any, server_pid: int, *, 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", type=int, default=60, help="episodes of the twin (default 60, ~1,800 images)")
+    p.add_argument("--episodes", type=int, default=180, help="episodes of the twin (default 180, ~5,500 images)")
     p.add_argument("--rounds", type=int, default=3, help="rounds of (local, S3) builds (default 3)")
-    p.add_argument(
-        "--ray", type=int, default=0, help="run the tasks on a local Ray with this many CPUs (default: in-process)"
-    )
+    p.add_argument("--ray", type=int, default=os.cpu_count() or 1, help="local Ray CPUs (default: all; 0: in-process)")
     p.add_argument("--json", default="benchmarks/out/build_s3.json", help="where to write the results")
     args = p.parse_args(argv)
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
@@ -117,7 +118,10 @@ def main(argv: list[str] | None = None) -> int:
             init_ray("local", num_cpus=args.ray, log=lambda s: None)
             started_ray = True
             executor = RayExecutor()
-        one_build(man, str(work / "warm"), executor, server.proc.pid, in_process=not args.ray)  # untimed: warm-up
+        # Untimed warm-ups: the process (TensorFlow, the source) and the server (a fresh SeaweedFS
+        # allocates its volumes at the first writes, a one-off pause that no long-running store has).
+        one_build(man, str(work / "warm"), executor, server.proc.pid, in_process=not args.ray)
+        one_build(man, "s3://flower/bench/warm", executor, server.proc.pid, in_process=not args.ray)
         rounds: list[dict[str, Any]] = []
         for r in range(args.rounds):
             local, remote = str(work / f"local{r}"), f"s3://flower/bench/round{r}"

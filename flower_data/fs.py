@@ -49,7 +49,7 @@ S3_REQUEST_TIMEOUT_S = 60.0
 #: Attempts of the S3 client's own retry strategy for one request (the loader adds its own on top).
 S3_RETRY_ATTEMPTS = 3
 #: Objects up to this size are staged in memory before their upload; larger ones in a temporary file.
-_SPOOL_BYTES = 64 << 20
+SPOOL_BYTES = 64 << 20
 
 
 class StorageError(OSError):
@@ -428,7 +428,7 @@ def atomic_writer(location: str | os.PathLike[str], *, fsync: bool = True, suffi
     s = os.fspath(location)
     _check_writable(s)
     if is_remote(s):
-        with tempfile.SpooledTemporaryFile(max_size=_SPOOL_BYTES) as buf:
+        with tempfile.SpooledTemporaryFile(max_size=SPOOL_BYTES) as buf:
             yield buf  # type: ignore[misc,unused-ignore]
             buf.seek(0)
             _upload(s, buf)  # type: ignore[arg-type,unused-ignore]
@@ -454,14 +454,19 @@ def atomic_writer(location: str | os.PathLike[str], *, fsync: bool = True, suffi
 
 def upload_file(local: str | os.PathLike[str], location: str | os.PathLike[str]) -> None:
     """Put the local file ``local`` at ``location`` whole (remote: one upload; local: copy + rename)."""
-    s = os.fspath(location)
     with open(local, "rb") as src:
-        if is_remote(s):
-            _check_writable(s)
-            _upload(s, src)
-        else:
-            with atomic_writer(s) as out:
-                shutil.copyfileobj(src, out, 8 << 20)
+        write_stream(location, src)
+
+
+def write_stream(location: str | os.PathLike[str], src: IO[bytes]) -> None:
+    """Put what the binary file ``src`` holds from its position to its end at ``location``, whole."""
+    s = os.fspath(location)
+    if is_remote(s):
+        _check_writable(s)
+        _upload(s, src)
+    else:
+        with atomic_writer(s) as out:
+            shutil.copyfileobj(src, out, 8 << 20)
 
 
 def delete(location: str | os.PathLike[str]) -> None:

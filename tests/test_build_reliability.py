@@ -239,14 +239,14 @@ def test_a_full_disk_is_one_line_naming_the_file_and_leaves_no_temp(
     part = out / "_build" / "stats" / "arm_a" / "arm_a-00000.json"
     assert lines == [f"build_soup: error: cannot write {part}: [Errno 28] No space left on device"]
     assert [p for p in out.rglob("*") if p.is_file()] == []  # the failed write left no temporary file
-    # A shard write that fails (write_shard names no file) names the output folder.
+    # A shard write that fails (an error naming no file) names the output folder.
     monkeypatch.undo()
     monkeypatch.setitem(READERS, "fake", FakeSource)
 
     def full(*args: Any, **kwargs: Any) -> Any:
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(write_pass, "write_shard", full)
+    monkeypatch.setattr(write_pass, "write_shards", full)
     rc, lines, err = main(soup_src, out, capsys=capsys)
     assert rc == 2 and "Traceback" not in err
     assert lines == [f"build_soup: error: cannot write {out}: [Errno 28] No space left on device"]

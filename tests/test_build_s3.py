@@ -145,26 +145,60 @@ def test_a_build_on_s3_is_the_local_build_byte_for_byte(
 
 
 class FailMidWrite:
-    """``write_shard`` whose third shard fails after its first samples (a worker dying mid-upload)."""
+    """``write_shards`` whose third shard fails after its first samples (a worker dying mid-upload),
+    while the uploads of the shards before it may still be running."""
 
     def __init__(self) -> None:
         self.calls = 0
-        self.real = write_pass.write_shard
+        self.real = write_pass.write_shards
         self.failed: str | None = None
 
-    def __call__(self, path: str, samples: Iterable[ShardSample], *, name: str) -> Any:
-        self.calls += 1
-        if self.calls != 3:
-            return self.real(path, samples, name=name)
-        self.failed = path
-
-        def dying() -> Iterator[ShardSample]:
+    def __call__(self, jobs: Iterable[tuple[str, str, Iterable[ShardSample]]], **kwargs: Any) -> Any:
+        def dying(samples: Iterable[ShardSample]) -> Iterator[ShardSample]:
             for i, s in enumerate(samples):
                 if i == 2:
                     raise ConnectionResetError(104, "Connection reset by peer")
                 yield s
 
-        return self.real(path, dying(), name=name)
+        changed = []
+        for where, name, samples in jobs:
+            self.calls += 1
+            if self.calls == 3:
+                self.failed, samples = where, dying(samples)
+            changed.append((where, name, samples))
+        return self.real(changed, **kwargs)
+
+
+def test_background_uploads_give_write_shards_bytes_and_raise_failures(
+    s3_env: S3Server, prefix: str, tmp_path: Path
+) -> None:
+    """``write_shards`` to the store (uploads overlapping the next shard's assembly) gives every shard
+    the bytes and record of ``write_shard`` on disk; a failed upload is raised once the others ended,
+    and its object never appears."""
+    from flower_data.shards import write_shard, write_shards
+    from tests.test_shards import _sample
+
+    groups = [[_sample(e, t) for t in range(5)] for e in range(6)]
+    names = [f"ds/ds-train-{i:06d}.tar" for i in range(len(groups))]
+    local = [write_shard(tmp_path / n, g, name=n) for n, g in zip(names, groups, strict=True)]
+    infos = write_shards([(f"{prefix}/{n}", n, g) for n, g in zip(names, groups, strict=True)], uploads=2)
+    assert infos == local
+    assert objects(s3_env, prefix) == {n: (tmp_path / n).read_bytes() for n in names}
+    real, sent = fs.write_stream, []
+
+    def flaky(where: str, src: Any) -> None:
+        if where.endswith("000002.tar"):
+            raise OSError(f"cannot write {where}: connection reset")
+        real(where, src)
+        sent.append(where)
+
+    other = prefix + "/again"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fs, "write_stream", flaky)
+        with pytest.raises(OSError, match=r"000002\.tar: connection reset"):
+            write_shards([(f"{other}/{n}", n, g) for n, g in zip(names, groups, strict=True)], uploads=2)
+    assert "ds/ds-train-000002.tar" not in objects(s3_env, other)
+    assert sorted(objects(s3_env, other)) == sorted(w[len(other) + 1 :] for w in sent)
 
 
 def test_resume_on_s3_after_a_crash_gives_the_same_bytes(
@@ -175,10 +209,10 @@ def test_resume_on_s3_after_a_crash_gives_the_same_bytes(
     loc = prefix + "/soup"
     # 1. A task fails mid-write: its shard never appears (no partial object), nor does its record.
     failing = FailMidWrite()
-    monkeypatch.setattr(write_pass, "write_shard", failing)
+    monkeypatch.setattr(write_pass, "write_shards", failing)
     with pytest.raises(ConnectionResetError):
         build(soup_src, loc)
-    monkeypatch.setattr(write_pass, "write_shard", failing.real)
+    monkeypatch.setattr(write_pass, "write_shards", failing.real)
     assert failing.failed is not None and failing.failed.startswith(loc + "/")
     first = objects(s3_env, loc)
     assert failing.failed[len(loc) + 1 :] not in first and "soup.json" not in first

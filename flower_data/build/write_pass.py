@@ -39,7 +39,7 @@ from flower_data.build.tally import DatasetTally
 from flower_data.chunking import chunk_actions
 from flower_data.episode import Episode, EpisodeError, Skip
 from flower_data.normalize import normalize
-from flower_data.shards import ShardInfo, ShardSample, sha256_stream, shard_name, verify_shard, write_shard
+from flower_data.shards import ShardInfo, ShardSample, sha256_stream, shard_name, verify_shard, write_shards
 from flower_data.standardize import standardize
 from flower_data.stats import ArrayStats, RunningStats
 
@@ -249,12 +249,11 @@ def val_sample_order(seed: int, dataset: str, ordinal: int, n: int) -> np.ndarra
 
 
 def _write_shards(out: str, names: list[str], samples: list[ShardSample], order: np.ndarray) -> list[dict[str, Any]]:
-    """``samples`` in ``order``, split evenly over the shards ``names``; their ShardInfo records."""
-    shards: list[dict[str, Any]] = []
-    for name, idx in zip(names, np.array_split(order, len(names)) if names else [], strict=True):
-        info = write_shard(fs.join(out, name), (samples[i] for i in idx), name=name)
-        shards.append(info.to_dict())
-    return shards
+    """``samples`` in ``order``, split evenly over the shards ``names``; their ShardInfo records (to
+    object storage, each upload overlaps the next shard's assembly: ``write_shards``)."""
+    parts = np.array_split(order, len(names)) if names else []
+    jobs = [(fs.join(out, name), name, [samples[i] for i in idx]) for name, idx in zip(names, parts, strict=True)]
+    return [info.to_dict() for info in write_shards(jobs)]
 
 
 def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:

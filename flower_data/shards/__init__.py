@@ -2,7 +2,7 @@
 
     format.py   member names, ShardSample / ShardInfo and their checks, sample_key, shard_name,
                 encode_sample / decode_sample (the one sample decoder)
-    writer.py   write_shard: fixed tar metadata, same samples -> same bytes, atomic rename
+    writer.py   write_shard(s): fixed tar metadata, same samples -> same bytes, atomic rename
     reader.py   iter_tar (the one tar reader: the loader's and read_shard's), read_shard,
                 sha256_file, verify_shard
 
@@ -33,7 +33,7 @@ from flower_data.shards.reader import (
     sha256_stream,
     verify_shard,
 )
-from flower_data.shards.writer import write_shard
+from flower_data.shards.writer import write_shard, write_shards
 
 __all__ = [
     "ARRAY_MEMBERS",
@@ -54,4 +54,5 @@ __all__ = [
     "shard_name",
     "verify_shard",
     "write_shard",
+    "write_shards",
 ]

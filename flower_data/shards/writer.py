@@ -12,8 +12,10 @@ from __future__ import annotations
 import hashlib
 import os
 import tarfile
+import tempfile
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import IO
 
@@ -91,6 +93,47 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
         if tmp.exists():
             tmp.unlink()
     return ShardInfo(name=name if name is not None else path.name, samples=count, bytes=size, sha256=digest)
+
+
+def write_shards(jobs: Iterable[tuple[str, str, Iterable[ShardSample]]], *, uploads: int = 2) -> list[ShardInfo]:
+    """``write_shard(location, samples, name=name)`` for each job in turn, the same bytes. To object
+    storage, a shard's upload runs on a background thread while the next shard is assembled (at most
+    ``uploads`` in flight, each staged like ``write_shard``'s); it returns once every upload ended,
+    and raises the first failure, after the uploads already started have ended."""
+    infos: list[ShardInfo] = []
+    pending: list[Future[None]] = []
+    with ThreadPoolExecutor(max_workers=max(1, uploads), thread_name_prefix="shard-upload") as pool:
+        for where, name, samples in jobs:
+            if not fs.is_remote(where):
+                infos.append(write_shard(where, samples, name=name))
+                continue
+            _raise_failed(pending)
+            while sum(not p.done() for p in pending) >= max(1, uploads):
+                wait(pending, return_when=FIRST_COMPLETED)
+            buf = tempfile.SpooledTemporaryFile(max_size=fs.SPOOL_BYTES)  # noqa: SIM115 (closed by _send)
+            try:
+                out, count = _write_tar(buf, samples, where)  # type: ignore[arg-type,unused-ignore]
+            except BaseException:
+                buf.close()
+                raise
+            infos.append(ShardInfo(name=name, samples=count, bytes=out.size, sha256=out.sha256.hexdigest()))
+            pending.append(pool.submit(_send, where, buf))  # type: ignore[arg-type,unused-ignore]
+    _raise_failed(pending)
+    return infos
+
+
+def _send(where: str, buf: IO[bytes]) -> None:
+    try:
+        buf.seek(0)
+        fs.write_stream(where, buf)
+    finally:
+        buf.close()
+
+
+def _raise_failed(futures: Sequence[Future[None]]) -> None:
+    for f in futures:
+        if f.done() and f.exception() is not None:
+            f.result()
 
 
 def _write_tar(f: IO[bytes], samples: Iterable[ShardSample], where: str) -> tuple[_HashingWriter, int]:
