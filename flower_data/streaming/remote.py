@@ -94,7 +94,35 @@ def storage_fault(url: str, e: BaseException) -> ReadFault:
     return ReadFault(msg, reason)
 
 
-class CurlStream:
+class _PulledStream:
+    """A read-only byte stream that a subclass's ``_fill`` feeds, a piece at a time, into ``_buf``
+    (setting ``_eof`` at the end); ``read(n)`` pulls until it has ``n`` bytes or the end."""
+
+    _buf: bytearray  # deleting from its front is cheap (CPython moves a start offset)
+    _eof: bool
+
+    def read(self, n: int = -1) -> bytes:
+        while not self._eof and (n < 0 or len(self._buf) < n):
+            self._fill()
+        k = len(self._buf) if n < 0 else min(n, len(self._buf))
+        data = bytes(self._buf[:k])
+        del self._buf[:k]
+        return data
+
+    def _fill(self) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class CurlStream(_PulledStream):
     """curl's output as a byte stream; a failed transfer raises :class:`ReadFault`
     (``connection_error`` or ``http_error``, from curl's exit status) on the read that reaches its end.
 
@@ -114,16 +142,8 @@ class CurlStream:
         # stderr: curl's one-line reason (-S), read only after it exited, so the pipe cannot fill.
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0)
         self._fd = self._proc.stdout.fileno()  # type: ignore[union-attr]
-        self._buf = bytearray()  # deleting from its front is cheap (CPython moves a start offset)
+        self._buf = bytearray()
         self._eof = False
-
-    def read(self, n: int = -1) -> bytes:
-        while not self._eof and (n < 0 or len(self._buf) < n):
-            self._fill()
-        k = len(self._buf) if n < 0 else min(n, len(self._buf))
-        data = bytes(self._buf[:k])
-        del self._buf[:k]
-        return data
 
     def _fill(self) -> None:
         ready, _, _ = select.select([self._fd], [], [], self.stall_timeout_s)
@@ -152,12 +172,6 @@ class CurlStream:
             if pipe is not None:
                 pipe.close()
 
-    def __enter__(self) -> CurlStream:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 def open_curl(url: str, *, stall_timeout_s: int = 30) -> IO[bytes]:
     """The opener of http(s) shards."""
@@ -185,7 +199,7 @@ def _close_quietly(f: Any) -> None:
         f.close()
 
 
-class ObjectStream:
+class ObjectStream(_PulledStream):
     """An object-store shard as a byte stream, read through :func:`flower_data.fs.open_input` in
     ranged requests (see the module doc); faults raise :class:`ReadFault`."""
 
@@ -209,14 +223,6 @@ class ObjectStream:
         self._buf = bytearray()
         self._eof = False
         self._closed = False
-
-    def read(self, n: int = -1) -> bytes:
-        while not self._eof and (n < 0 or len(self._buf) < n):
-            self._fill()
-        k = len(self._buf) if n < 0 else min(n, len(self._buf))
-        data = bytes(self._buf[:k])
-        del self._buf[:k]
-        return data
 
     def _wait(self, fut: Future[Any], what: str) -> Any:
         try:
@@ -275,12 +281,6 @@ class ObjectStream:
 
         for f in left:
             f.add_done_callback(done)
-
-    def __enter__(self) -> ObjectStream:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def open_remote(url: str, *, stall_timeout_s: int = 30) -> IO[bytes]:
