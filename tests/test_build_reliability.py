@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import importlib.util
 import os
 import shutil
 import signal
@@ -28,26 +27,12 @@ import pytest
 import flower_data.build.ray_executor as ray_executor
 import flower_data.build.write_pass as write_pass
 from flower_data import atomic, synth
-from flower_data.build.driver import BuildResult, run_build
 from flower_data.build.executors import LocalExecutor
-from flower_data.build.plan import BuildContext, BuildError, BuildOptions
-from flower_data.manifest import load_manifest
+from flower_data.build.plan import BuildContext, BuildError
 from flower_data.sources import READERS
-from tests.helpers.build_helpers import FakeSource, fake_soup, tree_digest
+from tests.helpers.build_helpers import REPO, FakeSource, fake_build, fake_main, fake_soup, load_build_soup, tree_digest
 
-REPO = Path(__file__).resolve().parents[1]
-BUILD_ARGS = ["--shard-size", "16", "--max-episodes-per-task", "4", "--seed", "3"]
-
-
-def _load_build_soup() -> Any:
-    spec = importlib.util.spec_from_file_location("build_soup", REPO / "pipelines" / "build_soup.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-build_soup = _load_build_soup()
+build_soup = load_build_soup()
 
 
 @pytest.fixture(autouse=True)
@@ -64,18 +49,12 @@ def soup_src(tmp_path: Path) -> Path:
     return tmp_path
 
 
-def build(tmp: Path, out: Path, *, executor: Any = None, **kw: Any) -> BuildResult:
-    manifest = load_manifest(tmp / "fake.yaml")
-    opts: dict[str, Any] = {"output": str(out), "shard_size": 16, "max_episodes_per_task": 4, "seed": 3, **kw}
-    return run_build(manifest, BuildOptions(**opts), executor or LocalExecutor(), log=lambda s: None)
+build = fake_build
 
 
 def main(tmp: Path, out: Path, *extra: str, capsys: pytest.CaptureFixture[str]) -> tuple[int, list[str], str]:
     """build_soup in-process on the LocalExecutor: exit status, its ``build_soup:`` lines on stderr, stderr."""
-    argv = ["--manifest", str(tmp / "fake.yaml"), "--output", str(out), *BUILD_ARGS, *extra]
-    capsys.readouterr()
-    rc = build_soup.main(argv, executor=LocalExecutor())
-    err = capsys.readouterr().err
+    rc, _, err = fake_main(tmp, out, *extra, capsys=capsys)
     return rc, [line for line in err.splitlines() if line.startswith("build_soup")], err
 
 
@@ -195,12 +174,19 @@ def test_leftover_temps_of_the_builds_own_writers_are_removed(soup_src: Path) ->
     ref = tree_digest(a)
     left = [
         "arm_a/.arm_a-train-000000.tar.4242.0badcafe.tmp",  # write_shard of a killed worker
-        "arm_a/.dataset_statistics.json.4242.tmp",  # write_json_atomic
-        "_build/stats/arm_a/.arm_a-00001.json.4242.tmp",  # a statistics part on a full disk
-        "_build/done/arm_b/.arm_b-00000.json.4242.tmp",  # a completion record
+        "arm_a/.dataset_statistics.json.4242.0badcafe.tmp",  # write_json_atomic
+        "_build/stats/arm_a/.arm_a-00001.json.4242.0badcafe.tmp",  # a statistics part on a full disk
+        "_build/done/arm_b/.arm_b-00000.json.4242.0badcafe.tmp",  # a completion record
         ".soup.json.4242.0badcafe.tmp",  # write_soup
+        ".report.md.4242.0badcafe.tmp",
+        "plots/.contact_sheet.png.4242.0badcafe.tmp.png",
+        # Names of the writers of earlier versions (no random part), left in an old output folder.
+        "arm_a/.dataset_statistics.json.4242.tmp",
+        "_build/stats/arm_a/.arm_a-00001.json.4242.tmp",
+        "_build/done/arm_b/.arm_b-00000.json.4242.tmp",
         ".report.md.4242.tmp",
         "plots/.contact_sheet.4242.tmp.png",
+        "plots/.actions_arm_a.4242.tmp.png",
     ]
     for rel in left:
         (a / rel).write_bytes(b"partial")

@@ -40,10 +40,12 @@ SHARD_LEDGER = "shards"
 STATS_FILE = "dataset_statistics.json"
 #: Top-level files the build writes.
 TOP_FILES = ("soup.json", "report.md")
-#: Report plots (``report.py``) and their temporary files (``.<stem>.<pid>.tmp.png``).
-_PLOT = re.compile(r"(actions_.+|contact_sheet)\.png|\.(actions_.+|contact_sheet)\.\d+\.tmp\.png")
-#: Temporary files of ``flower_data.atomic.write_json_atomic`` (``.<name>.<pid>.tmp``), the only writer in the state dir.
-_STATE_TEMP = re.compile(r"\..+\.json\.\d+\.tmp")
+#: Report plots (``report.py``) and their temporary files (``.<name>.<pid>.<random>.tmp.png``;
+#: ``.<stem>.<pid>.tmp.png`` from earlier versions).
+_PLOT = re.compile(r"(actions_.+|contact_sheet)\.png|\.(actions_.+|contact_sheet)(\.png)?\.\d+(\.[0-9a-f]+)?\.tmp\.png")
+#: Temporary files of ``flower_data.atomic.write_json_atomic``, the only writer in the state dir
+#: (``.<name>.<pid>.<random>.tmp``; ``.<name>.<pid>.tmp`` from earlier versions).
+_STATE_TEMP = re.compile(r"\..+\.json\.\d+(\.[0-9a-f]+)?\.tmp")
 #: The probe of ``fs.check_writable`` (``_build/.write-probe.<pid>.<random>.tmp``), left where a driver died.
 _PROBE = re.compile(r"\.write-probe\.\d+\.[0-9a-f]+\.tmp")
 #: Completion records read at once from object storage (one request each).

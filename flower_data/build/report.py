@@ -213,16 +213,8 @@ def plot_contact_sheet(path: str, index: SoupIndex, root: str, per_dataset: int 
 
 
 def _save(fig: object, location: str) -> None:
-    if fs.is_remote(location):
-        buf = io.BytesIO()
-        fig.savefig(buf, dpi=90, format="png")  # type: ignore[attr-defined]
-        fs.write_bytes(location, buf.getvalue())
-        return
-    path = Path(location)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.stem}.{os.getpid()}.tmp.png"
-    fig.savefig(tmp, dpi=90)  # type: ignore[attr-defined]
-    os.replace(tmp, path)
+    with fs.atomic_writer(location, fsync=False, suffix=".png") as f:
+        fig.savefig(f, dpi=90, format="png")  # type: ignore[attr-defined]
 
 
 def write_report(

@@ -13,10 +13,8 @@ import hashlib
 import os
 import tarfile
 import tempfile
-import uuid
 from collections.abc import Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from pathlib import Path
 from typing import IO
 
 from flower_data import fs
@@ -68,31 +66,15 @@ def write_shard(path: str | os.PathLike[str], samples: Iterable[ShardSample], *,
     member, and the SHA-256 taken while writing instead of re-reading the file. Member headers come
     from :class:`_Headers`, which splices name and size into a header ``tarfile`` built.
     """
-    if fs.is_remote(path):
-        where = os.fspath(path)
-        with fs.atomic_writer(where) as f:  # uploaded whole when the block ends, nothing on an error
-            out, count = _write_tar(f, samples, where)
-        return ShardInfo(
-            name=name if name is not None else fs.basename(where),
-            samples=count,
-            bytes=out.size,
-            sha256=out.sha256.hexdigest(),
-        )
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            out, count = _write_tar(f, samples, str(path))
-            f.flush()
-            os.fsync(f.fileno())
-        size, digest = out.size, out.sha256.hexdigest()
-        assert size == tmp.stat().st_size
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return ShardInfo(name=name if name is not None else path.name, samples=count, bytes=size, sha256=digest)
+    where = os.fspath(path)
+    with fs.atomic_writer(where) as f:  # rename (locally) or upload (remote) when the block ends; nothing on an error
+        out, count = _write_tar(f, samples, where)
+    return ShardInfo(
+        name=name if name is not None else fs.basename(where),
+        samples=count,
+        bytes=out.size,
+        sha256=out.sha256.hexdigest(),
+    )
 
 
 def write_shards(jobs: Iterable[tuple[str, str, Iterable[ShardSample]]], *, uploads: int = 2) -> list[ShardInfo]:
