@@ -117,6 +117,13 @@ def display(location: str | os.PathLike[str]) -> str:
     return urllib.parse.urlunsplit((u.scheme, host, u.path, "", ""))
 
 
+def tidy(location: str) -> str:
+    """A remote location without empty path parts (``s3://b//x/`` is ``s3://b/x``), query kept."""
+    scheme, rest = location.split("://", 1)
+    rest, sep, query = rest.partition("?")
+    return f"{scheme}://{'/'.join(q for q in rest.split('/') if q)}{sep}{query}"
+
+
 # -- resolving a remote location to (pyarrow filesystem, path) ---------------------------------------
 
 _cache: dict[tuple[str, str, int], Any] = {}

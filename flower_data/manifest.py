@@ -240,9 +240,7 @@ def _normalise(path: str) -> str:
     """Remote: no doubled or trailing ``/`` (``--data-root s3://b/x/`` + ``/name``); ``file://``: its
     path; a relative local path is relative to the working directory, as a user types it."""
     if fs.is_remote(path):
-        scheme, rest = path.split("://", 1)
-        rest, sep, query = rest.partition("?")
-        return f"{scheme}://{'/'.join(q for q in rest.split('/') if q)}{sep}{query}"
+        return fs.tidy(path)
     path = str(fs.local_path(path)) if path.startswith("file://") else path
     return path if os.path.isabs(path) else os.path.normpath(path)
 

@@ -126,11 +126,9 @@ def output_location(arg: str) -> str:
             raise ValueError(f"--output {shown}: unsupported scheme {scheme}:// (use a path, s3://, gs:// or hf://)")
         if scheme not in fs.WRITABLE_SCHEMES:
             raise ValueError(f"--output {shown}: {scheme}:// is read-only (write to a path, s3://, gs:// or hf://)")
-        given, rest = arg.split("://", 1)
-        rest, sep, query = rest.partition("?")
-        if not rest.strip("/"):
+        if not arg.split("://", 1)[1].partition("?")[0].strip("/"):
             raise ValueError(f"--output {scheme}://: names no bucket (write {scheme}://bucket/prefix)")
-        return f"{given}://{'/'.join(q for q in rest.split('/') if q)}{sep}{query}"  # no empty path part
+        return fs.tidy(arg)
     first = arg.split("/", 1)[0]
     if "://" not in arg and first.endswith(":") and first[:-1].lower() in (*fs.REMOTE_SCHEMES, "file"):
         raise ValueError(
