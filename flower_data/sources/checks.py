@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from flower_data.episode import EpisodeError, RawEpisode, Skip
+from flower_data.episode import EpisodeError, RawEpisode, ReadSlice, Skip
 from flower_data.skip_reasons import SkipReason
 
 Kind = Literal["tensor", "image", "text"]
@@ -196,3 +196,32 @@ def episode_ranges(dataset: str, counts: list[tuple[str, int]], max_episodes: in
             out.append((name, offset + a, offset + min(n, a + max_episodes)))
         offset += n
     return out
+
+
+def plan_slices(source: Any, counts: list[tuple[str, int]], max_episodes: int) -> list[ReadSlice]:
+    """A reader's ``plan``: the :func:`episode_ranges` of its files as slices of ``source`` (a reader
+    with ``dataset``, ``format``, ``path`` and ``split``)."""
+    return [
+        ReadSlice(
+            dataset=source.dataset, format=source.format, path=source.path, split=source.split, start=a, stop=b, file=f
+        )
+        for f, a, b in episode_ranges(source.dataset, counts, max_episodes)
+    ]
+
+
+def read_specs(
+    source: Any, part: ReadSlice, *, images: bool, errors: str, keys: Collection[str] | None
+) -> tuple[frozenset[str] | None, dict[str, StepSpec]]:
+    """What a reader's ``read`` checks first (``errors``, ``keys``, a slice within the source's
+    episodes): the step keys asked for (None = all) and the specs of the fields to read (image
+    fields only with ``images``)."""
+    check_errors_arg(errors)
+    wanted = check_keys(source.dataset, source.path, source.step_specs, keys)
+    if part.stop > source.num_episodes():
+        raise ValueError(
+            f"dataset {source.dataset!r}: slice {part.label()} runs past the {source.num_episodes()} episodes"
+        )
+    specs = {
+        k: s for k, s in source.step_specs.items() if (images or s.kind != "image") and (wanted is None or k in wanted)
+    }
+    return wanted, specs

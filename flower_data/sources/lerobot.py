@@ -60,10 +60,9 @@ from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
     StepSpec,
     check_episode,
-    check_errors_arg,
-    check_keys,
     check_options,
-    episode_ranges,
+    plan_slices,
+    read_specs,
 )
 from flower_data.sources.lerobot_meta import (
     INFO_PATH,
@@ -250,30 +249,16 @@ class LeRobotSource:
         return runs
 
     def plan(self, max_episodes: int) -> list[ReadSlice]:
-        counts = [(name, len(pos)) for name, pos in self._runs(0, self.num_episodes())]
-        return [
-            ReadSlice(
-                dataset=self.dataset, format=self.format, path=self.path, split=self.split, start=a, stop=b, file=name
-            )
-            for name, a, b in episode_ranges(self.dataset, counts, max_episodes)
-        ]
+        return plan_slices(self, [(name, len(pos)) for name, pos in self._runs(0, self.num_episodes())], max_episodes)
 
     def read(
         self, part: ReadSlice, *, images: bool = True, errors: str = "raise", keys: Collection[str] | None = None
     ) -> Iterator[RawEpisode | Skip]:
-        check_errors_arg(errors)
-        wanted = check_keys(self.dataset, self.path, self.step_specs, keys)
-        if part.stop > self.num_episodes():
-            raise ValueError(
-                f"dataset {self.dataset!r}: slice {part.label()} runs past the {self.num_episodes()} episodes"
-            )
-        out_keys = [
-            k for k, s in self.step_specs.items() if (wanted is None or k in wanted) and (images or s.kind != "image")
-        ]
+        _, specs = read_specs(self, part, images=images, errors=errors, keys=keys)
+        out_keys = list(specs)
         videos = [k for k in out_keys if k in self.info.videos]
         columns = [k for k in out_keys if k not in videos and k != TASK_KEY]
         columns += [c for c in self._internal(out_keys, videos) if c not in columns]
-        specs = {k: self.step_specs[k] for k in out_keys}
         decoders: dict[str, Any] = {}  # mp4 location -> VideoFile, or the VideoProblem it opened with
         try:
             for name, positions in self._runs(part.start, part.stop):

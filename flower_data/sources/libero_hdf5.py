@@ -42,10 +42,9 @@ from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
     StepSpec,
     check_episode,
-    check_errors_arg,
-    check_keys,
     check_options,
-    episode_ranges,
+    plan_slices,
+    read_specs,
 )
 
 LANGUAGE_KEY = "language_instruction"
@@ -214,28 +213,12 @@ class LiberoHdf5Source:
         return sum(len(demos) for _, demos, _, _ in self._files())
 
     def plan(self, max_episodes: int) -> list[ReadSlice]:
-        counts = [(fs.basename(p), len(demos)) for p, demos, _, _ in self._files()]
-        return [
-            ReadSlice(
-                dataset=self.dataset, format=self.format, path=self.path, split=self.split, start=a, stop=b, file=name
-            )
-            for name, a, b in episode_ranges(self.dataset, counts, max_episodes)
-        ]
+        return plan_slices(self, [(fs.basename(p), len(demos)) for p, demos, _, _ in self._files()], max_episodes)
 
     def read(
         self, part: ReadSlice, *, images: bool = True, errors: str = "raise", keys: Collection[str] | None = None
     ) -> Iterator[RawEpisode | Skip]:
-        check_errors_arg(errors)
-        wanted = check_keys(self.dataset, self.path, self.step_specs, keys)
-        if part.stop > self.num_episodes():
-            raise ValueError(
-                f"dataset {self.dataset!r}: slice {part.label()} runs past the {self.num_episodes()} episodes"
-            )
-        specs = {
-            k: s
-            for k, s in self.step_specs.items()
-            if (images or s.kind != "image") and (wanted is None or k in wanted)
-        }
+        _, specs = read_specs(self, part, images=images, errors=errors, keys=keys)
         offset = 0
         for path, demos, instruction, info in self._files():
             a, b = max(part.start, offset), min(part.stop, offset + len(demos))

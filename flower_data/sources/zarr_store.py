@@ -45,10 +45,9 @@ from flower_data.skip_reasons import SkipReason
 from flower_data.sources.checks import (
     StepSpec,
     check_episode,
-    check_errors_arg,
-    check_keys,
     check_options,
-    episode_ranges,
+    plan_slices,
+    read_specs,
 )
 
 LANGUAGE_KEY = "language_instruction"
@@ -190,10 +189,7 @@ class ZarrSource:
         return len(self._ends)
 
     def plan(self, max_episodes: int) -> list[ReadSlice]:
-        return [
-            ReadSlice(dataset=self.dataset, format=self.format, path=self.path, split=self.split, start=a, stop=b)
-            for _, a, b in episode_ranges(self.dataset, [("", self.num_episodes())], max_episodes)
-        ]
+        return plan_slices(self, [("", self.num_episodes())], max_episodes)
 
     def _bounds(self, i: int) -> tuple[int, int]:
         return (int(self._ends[i - 1]) if i > 0 else 0), int(self._ends[i])
@@ -201,20 +197,11 @@ class ZarrSource:
     def read(
         self, part: ReadSlice, *, images: bool = True, errors: str = "raise", keys: Collection[str] | None = None
     ) -> Iterator[RawEpisode | Skip]:
-        check_errors_arg(errors)
-        wanted = check_keys(self.dataset, self.path, self.step_specs, keys)
-        if part.stop > self.num_episodes():
-            raise ValueError(
-                f"dataset {self.dataset!r}: slice {part.label()} runs past the {self.num_episodes()} episodes"
-            )
+        wanted, specs = read_specs(self, part, images=images, errors=errors, keys=keys)
         if part.num_episodes == 0:
             return
         language = wanted is None or LANGUAGE_KEY in wanted
-        arrays = [
-            k
-            for k, s in self.step_specs.items()
-            if k != LANGUAGE_KEY and (images or s.kind != "image") and (wanted is None or k in wanted)
-        ]
+        arrays = [k for k in specs if k != LANGUAGE_KEY]
         lo, hi = self._bounds(part.start)[0], self._bounds(part.stop - 1)[1]
         # Chunks of the slice's rows that the store lacks, per array (zarr reads them as fill); on
         # object storage the reads below find them (``zarr_layer``), so they are not asked first.
