@@ -12,7 +12,6 @@ tests/test_build_reliability.py; one slow test goes through a local Ray with a w
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import os
 import re
 import signal
@@ -29,31 +28,21 @@ import pytest
 import flower_data.build.ray_executor as ray_executor
 import flower_data.build.write_pass as write_pass
 from flower_data import fs, synth
-from flower_data.build.driver import BuildResult, run_build
+from flower_data.build.driver import run_build
 from flower_data.build.executors import LocalExecutor
 from flower_data.build.plan import BuildOptions
 from flower_data.manifest import load_manifest
 from flower_data.shards import ShardSample
 from flower_data.soup import SoupIndex
 from flower_data.sources import READERS
-from tests.helpers.build_helpers import FakeSource, fake_soup, tree_digest
+from tests.helpers.build_helpers import REPO, FakeSource, fake_build, fake_main, fake_soup, load_build_soup, tree_digest
 from tests.helpers.s3 import SECRET_KEY, S3Server
 
-REPO = Path(__file__).resolve().parents[1]
-BUILD_ARGS = ["--shard-size", "16", "--max-episodes-per-task", "4", "--seed", "3"]
 #: Episodes of fake dataset arm_a that the build skips (both passes), so records carry skips too.
 BAD = {2: "nan_action", 7: "undecodable_image"}
 
 
-def _load_build_soup() -> Any:
-    spec = importlib.util.spec_from_file_location("build_soup", REPO / "pipelines" / "build_soup.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-build_soup = _load_build_soup()
+build_soup = load_build_soup()
 
 
 @pytest.fixture(autouse=True)
@@ -79,19 +68,12 @@ def prefix(request: pytest.FixtureRequest) -> str:
     return "s3://flower/" + re.sub(r"[^A-Za-z0-9_.-]+", "-", request.node.name)
 
 
-def build(tmp: Path, out: str, *, executor: Any = None, **kw: Any) -> BuildResult:
-    manifest = load_manifest(tmp / "fake.yaml")
-    opts: dict[str, Any] = {"output": out, "shard_size": 16, "max_episodes_per_task": 4, "seed": 3, **kw}
-    return run_build(manifest, BuildOptions(**opts), executor or LocalExecutor(), log=lambda s: None)
+build = fake_build
 
 
 def main(tmp: Path, out: str, *extra: str, capsys: pytest.CaptureFixture[str], **kw: Any) -> tuple[int, str, str]:
     """build_soup in-process (LocalExecutor unless ``executor=None`` is passed): status, stdout, stderr."""
-    argv = ["--manifest", str(tmp / "fake.yaml"), "--output", out, *BUILD_ARGS, *extra]
-    capsys.readouterr()
-    rc = build_soup.main(argv, executor=kw.get("executor", LocalExecutor()))
-    got = capsys.readouterr()
-    return rc, got.out, got.err
+    return fake_main(tmp, out, *extra, capsys=capsys, executor=kw.get("executor", "local"))
 
 
 def objects(server: S3Server, location: str) -> dict[str, bytes]:

@@ -7,7 +7,9 @@ documented math (the padding rule of docs/build_soup.md, normalisation) without 
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import importlib.util
 import io
 from collections.abc import Collection, Iterator
 from dataclasses import replace
@@ -19,6 +21,10 @@ from PIL import Image
 
 from flower_data.episode import RawEpisode, ReadSlice, Skip
 from flower_data.sources.checks import StepSpec
+
+REPO = Path(__file__).resolve().parents[2]
+#: build_soup options of the fake builds (``fake_build``'s defaults as command-line options).
+BUILD_ARGS = ["--shard-size", "16", "--max-episodes-per-task", "4", "--seed", "3"]
 
 #: Size of every fake frame (the size FakeSource declares).
 FRAME_H, FRAME_W = 24, 32
@@ -213,3 +219,39 @@ def tree_digest(root: Path, *, exclude: tuple[str, ...] = ("report.md", "plots")
         if p.is_file() and rel.split("/")[0] not in exclude:
             out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
     return out
+
+
+@functools.cache
+def load_build_soup() -> Any:
+    """pipelines/build_soup.py as a module (a script, not a package module)."""
+    spec = importlib.util.spec_from_file_location("build_soup", REPO / "pipelines" / "build_soup.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def fake_build(tmp: Path, out: str | Path, *, executor: Any = None, **kw: Any) -> Any:
+    """``run_build`` of ``tmp/fake.yaml`` into ``out`` with BUILD_ARGS' options (``kw`` overrides
+    them), in-process unless ``executor`` says otherwise: the BuildResult."""
+    from flower_data.build.driver import run_build
+    from flower_data.build.executors import LocalExecutor
+    from flower_data.build.plan import BuildOptions
+    from flower_data.manifest import load_manifest
+
+    opts: dict[str, Any] = {"output": str(out), "shard_size": 16, "max_episodes_per_task": 4, "seed": 3, **kw}
+    return run_build(
+        load_manifest(tmp / "fake.yaml"), BuildOptions(**opts), executor or LocalExecutor(), log=lambda s: None
+    )
+
+
+def fake_main(tmp: Path, out: str | Path, *extra: str, capsys: Any, executor: Any = "local") -> tuple[int, str, str]:
+    """``build_soup.main`` on ``tmp/fake.yaml`` with BUILD_ARGS and ``extra`` (on the LocalExecutor
+    unless ``executor`` is given; None: build_soup's own Ray): exit status, stdout, stderr."""
+    from flower_data.build.executors import LocalExecutor
+
+    argv = ["--manifest", str(tmp / "fake.yaml"), "--output", str(out), *BUILD_ARGS, *extra]
+    capsys.readouterr()
+    rc = load_build_soup().main(argv, executor=LocalExecutor() if executor == "local" else executor)
+    got = capsys.readouterr()
+    return rc, got.out, got.err
