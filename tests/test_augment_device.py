@@ -24,7 +24,14 @@ from PIL import Image
 
 import flower_data.streaming.batch as batch_module
 from flower_data.streaming import FlowerLoader, make_loader
-from flower_data.streaming.augment import AugmentParams, augment, colour_affine, packed, sample_augment
+from flower_data.streaming.augment import (
+    AugmentParams,
+    augment,
+    colour_affine,
+    packed,
+    sample_augment,
+    sample_augment_batch,
+)
 from flower_data.streaming.loader import _TAG_AUGMENT
 from flower_train import augment_device
 from flower_train.augment_device import augment_batch, augment_images
@@ -150,11 +157,12 @@ def test_loader_ships_the_worker_draws_and_the_trainer_reproduces_its_batches(so
     for b, (wb, db) in enumerate(zip(worker, device, strict=True)):
         assert set(db) == set(wb) | {"augment_box", "augment_colour"} and db["key"] == wb["key"]
         assert all(torch.equal(wb[k], db[k]) for k in ("actions", "actions_valid", "proprio", "dataset"))
+        # The worker's generator for (seed, rank, batch): per view, one draw per row.
+        rng = np.random.default_rng(np.random.SeedSequence([3, _TAG_AUGMENT, 0, b]))
+        draws = {v: sample_augment_batch(rng, 8, h, w) for v in VIEWS}
         for j in range(8):
-            # The worker's generator for (seed, rank, batch, slot), one draw per view the sample has.
-            rng = np.random.default_rng(np.random.SeedSequence([3, _TAG_AUGMENT, 0, b, j]))
             for v in VIEWS:
-                want = packed(sample_augment(rng, h, w), h, w) if db["image_mask"][v][j] else identity
+                want = packed(draws[v][j], h, w) if db["image_mask"][v][j] else identity
                 missing += not db["image_mask"][v][j]
                 assert db["augment_box"][v][j].tolist() == list(want[0])
                 assert db["augment_colour"][v][j].tolist() == list(want[1])
@@ -197,7 +205,7 @@ def test_eval_ships_no_draws(soup: Soup) -> None:
     sample = next(iter(soup.truth["arm"].values()))
     kw: dict[str, Any] = dict(layout=layout, dataset_index=0, dataset_name="arm", robot_type="r")
     kw["action_space"] = ds.action_space
-    kw |= dict(action_space_index=0, action_dim=ds.action_dim, proprio_dim=3, control_hz=5.0, rng=None)
+    kw |= dict(action_space_index=0, action_dim=ds.action_dim, proprio_dim=3, control_hz=5.0, draws=None)
     batch_module.fill_row(arr, 1, sample, **kw)
     assert arr["augment_box"]["wrist"][1].tolist() == [0, 0, SIZE[1], SIZE[0]]
     assert arr["augment_colour"]["primary"][1].tolist() == [1, 1, 1, 0, 0, 1, 2, 3]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import itertools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import torch
 from PIL import Image
 
 from flower_data.streaming import make_loader
-from flower_data.streaming.augment import AugmentParams, augment, sample_augment
+from flower_data.streaming.augment import AugmentParams, augment, sample_augment, sample_augment_batch
 from tests.helpers.soup_factory import Soup, Spec, make_soup
 
 
@@ -91,6 +92,38 @@ def test_augmentation_on_for_training_off_for_eval(soup: Soup) -> None:
     np.testing.assert_array_equal(ev["actions"].numpy(), tr["actions"].numpy())
     diff = (ev["images"]["primary"].int() - tr["images"]["primary"].int()).abs().float().mean(dim=(1, 2, 3))
     assert (diff > 0).all()
+
+
+def test_batch_draws_follow_the_crop_rule_row_by_row() -> None:
+    """sample_augment_batch against a per-row reference in plain Python on the same uniform numbers
+    (drawn in its documented order): area in [0.8, 1] x image, ratio in [0.9, 1.1], the first of ten
+    tries that fits (Python's round), else the whole image; then offsets, colour factors, op order."""
+    for n, h, w in ((64, 224, 224), (16, 2, 200), (32, 17, 15)):
+        got = sample_augment_batch(np.random.default_rng(7), n, h, w)
+        r = np.random.default_rng(7)
+        scale, logr = r.uniform(0.8, 1.0, (n, 10)), r.uniform(math.log(0.9), math.log(1.1), (n, 10))
+        boxes = []
+        for i in range(n):
+            cw, ch = w, h
+            for k in range(10):
+                tw = round(math.sqrt(h * w * scale[i, k] * math.exp(logr[i, k])))
+                th = round(math.sqrt(h * w * scale[i, k] / math.exp(logr[i, k])))
+                if 0 < tw <= w and 0 < th <= h:
+                    cw, ch = tw, th
+                    break
+            boxes.append((cw, ch))
+        cws, chs = np.array([b[0] for b in boxes]), np.array([b[1] for b in boxes])
+        x0, y0 = r.integers(0, w - cws + 1), r.integers(0, h - chs + 1)
+        colour = [r.uniform(0.9, 1.1, n), r.uniform(0.9, 1.1, n), r.uniform(0.9, 1.1, n), r.uniform(-0.05, 0.05, n)]
+        order = r.permuted(np.tile(np.arange(4), (n, 1)), axis=1)
+        for i, p in enumerate(got):
+            assert p.box == (x0[i], y0[i], x0[i] + cws[i], y0[i] + chs[i])
+            assert (p.brightness, p.contrast, p.saturation, p.hue) == tuple(c[i] for c in colour)
+            assert p.order == tuple(order[i]) and sorted(p.order) == [0, 1, 2, 3]
+        if h == 2:  # near-square crops of 80-100 % of a 2x200 image never fit: the whole image
+            assert all(p.box == (0, 0, w, h) for p in got)
+        else:
+            assert len({p.box for p in got}) > 4
 
 
 def test_augment_parameter_ranges_and_effects() -> None:

@@ -42,25 +42,38 @@ class AugmentParams:
 
 
 def sample_augment(rng: np.random.Generator, h: int, w: int) -> AugmentParams:
-    """Draw crop and colour parameters (torchvision's RandomResizedCrop rule: 10 tries, then centre)."""
-    area = h * w
-    box = (0, 0, w, h)
-    for _ in range(10):
-        target = area * rng.uniform(*CROP_SCALE)
-        ratio = math.exp(rng.uniform(math.log(CROP_RATIO[0]), math.log(CROP_RATIO[1])))
-        cw, ch = round(math.sqrt(target * ratio)), round(math.sqrt(target / ratio))
-        if 0 < cw <= w and 0 < ch <= h:
-            x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
-            box = (x0, y0, x0 + cw, y0 + ch)
-            break
-    return AugmentParams(
-        box=box,
-        brightness=float(rng.uniform(1 - BRIGHTNESS, 1 + BRIGHTNESS)),
-        contrast=float(rng.uniform(*CONTRAST)),
-        saturation=float(rng.uniform(*SATURATION)),
-        hue=float(rng.uniform(-HUE, HUE)),
-        order=tuple(int(i) for i in rng.permutation(4)),
-    )
+    """One draw of crop and colour parameters (:func:`sample_augment_batch` of one)."""
+    return sample_augment_batch(rng, 1, h, w)[0]
+
+
+def sample_augment_batch(rng: np.random.Generator, n: int, h: int, w: int) -> list[AugmentParams]:
+    """``n`` draws of crop and colour parameters, array by array from one generator (the loader
+    takes one per batch and view, not one per image). The crop is torchvision's RandomResizedCrop
+    rule: the first of 10 tries (area CROP_SCALE of the image, aspect ratio CROP_RATIO, rounded)
+    that fits, else the whole image; the colour factors are uniform in their ranges, the order of
+    the four colour ops a random permutation."""
+    target = h * w * rng.uniform(*CROP_SCALE, size=(n, 10))
+    ratio = np.exp(rng.uniform(math.log(CROP_RATIO[0]), math.log(CROP_RATIO[1]), size=(n, 10)))
+    cws, chs = np.rint(np.sqrt(target * ratio)).astype(np.int64), np.rint(np.sqrt(target / ratio)).astype(np.int64)
+    fits = (cws > 0) & (cws <= w) & (chs > 0) & (chs <= h)
+    rows, first = np.arange(n), fits.argmax(axis=1)
+    ok = fits[rows, first]
+    cw, ch = np.where(ok, cws[rows, first], w), np.where(ok, chs[rows, first], h)
+    x0, y0 = rng.integers(0, w - cw + 1), rng.integers(0, h - ch + 1)  # 0 for the whole image
+    bright = rng.uniform(1 - BRIGHTNESS, 1 + BRIGHTNESS, n)
+    contrast, saturation, hue = rng.uniform(*CONTRAST, n), rng.uniform(*SATURATION, n), rng.uniform(-HUE, HUE, n)
+    order = rng.permuted(np.tile(np.arange(4), (n, 1)), axis=1)
+    return [
+        AugmentParams(
+            box=(int(x0[i]), int(y0[i]), int(x0[i] + cw[i]), int(y0[i] + ch[i])),
+            brightness=float(bright[i]),
+            contrast=float(contrast[i]),
+            saturation=float(saturation[i]),
+            hue=float(hue[i]),
+            order=tuple(int(k) for k in order[i]),
+        )
+        for i in range(n)
+    ]
 
 
 _LUMA = np.array([0.299, 0.587, 0.114])

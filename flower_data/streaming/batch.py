@@ -23,7 +23,7 @@ from PIL import Image
 from flower_data.images import rgbx_image
 from flower_data.shards import ShardSample
 from flower_data.skip_reasons import SkipReason
-from flower_data.streaming.augment import AugmentParams, augment, packed, sample_augment
+from flower_data.streaming.augment import AugmentParams, augment, packed
 from flower_data.streaming.decode import SampleError, decode_rgbx, to_chw
 
 
@@ -206,9 +206,10 @@ def fill_row(
     action_dim: int,
     proprio_dim: int,
     control_hz: float,
-    rng: np.random.Generator | None,
+    draws: Mapping[str, AugmentParams] | None,
 ) -> None:
-    """Decode sample ``s`` into row ``j``; raises SampleError before writing anything on a bad sample."""
+    """Decode sample ``s`` into row ``j``, augmented by ``draws`` (per view; None: not augmented);
+    raises SampleError before writing anything on a bad sample."""
     where = f"dataset {dataset_name} sample {s.key}"
     if s.actions.shape != (layout.horizon, action_dim):
         raise SampleError(
@@ -218,16 +219,16 @@ def fill_row(
     if s.proprio is not None and s.proprio.shape != (proprio_dim,):
         raise SampleError(SkipReason.WRONG_SHAPE, f"{where}: proprio {list(s.proprio.shape)}, expected [{proprio_dim}]")
     images: dict[str, Image.Image | np.ndarray] = {}
-    draws: dict[str, AugmentParams] = {}
+    shipped: dict[str, AugmentParams] = {}
     for v in layout.views:
         if v in s.images:
             px = decode_rgbx(s.images[v], layout.image_size, where=f"{where} view {v}")
-            if rng is None:
+            if draws is None:
                 images[v] = px  # RGBX words straight into the planes (to_chw)
             elif layout.augment_params:  # the same draw, applied by the trainer on its device
-                images[v], draws[v] = px, sample_augment(rng, px.shape[0], px.shape[1])
+                images[v], shipped[v] = px, draws[v]
             else:
-                images[v] = augment(rgbx_image(px), sample_augment(rng, px.shape[0], px.shape[1]))
+                images[v] = augment(rgbx_image(px), draws[v])
     for v in layout.views:
         got = images.get(v)
         if got is None:
@@ -237,7 +238,7 @@ def fill_row(
             to_chw(got, batch["images"][v][j])
             batch["image_mask"][v][j] = True
         if layout.augment_params:
-            batch["augment_box"][v][j], batch["augment_colour"][v][j] = packed(draws.get(v), *layout.image_size)
+            batch["augment_box"][v][j], batch["augment_colour"][v][j] = packed(shipped.get(v), *layout.image_size)
     instruction = str(s.meta.get("language", ""))
     batch["language"][j] = instruction
     batch["prompt"][j] = prompt(robot_type, action_space, instruction)

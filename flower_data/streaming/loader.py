@@ -24,6 +24,7 @@ import torch.utils.data
 
 from flower_data.shards import RawSample
 from flower_data.soup import SoupDataset, SoupIndex, load_soup
+from flower_data.streaming.augment import AugmentParams, sample_augment_batch
 from flower_data.streaming.batch import (
     Batch,
     BufferRing,
@@ -80,6 +81,14 @@ def _layout(soup: SoupIndex, cfg: LoaderConfig) -> Layout:
         max_proprio_dim=soup.max_proprio_dim,
         augment_params=cfg.train and cfg.augment_on == "device",
     )
+
+
+def augment_draws(cfg: LoaderConfig, layout: Layout, batch: int) -> dict[str, list[AugmentParams]]:
+    """The augmentation draws of this rank's batch ``batch``: per view, one per row, all from one
+    generator seeded by (seed, rank, batch), so a resumed loader draws them again, the same."""
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _TAG_AUGMENT, cfg.rank, batch]))
+    h, w = layout.image_size
+    return {v: sample_augment_batch(rng, cfg.batch_size, h, w) for v in layout.views}
 
 
 def _bounds(ds: SoupDataset) -> ValueBounds:
@@ -194,17 +203,14 @@ class SoupStream(torch.utils.data.IterableDataset):
         while True:
             slot, buffer = ring.take(b) if ring is not None else (-1, None)
             arr = empty_batch(layout, cfg.batch_size, shared=shared, buffer=buffer)
-            rngs: list[np.random.Generator | None] = []
+            draws = augment_draws(cfg, layout, b) if cfg.train else None
             urls: list[str] = []
             for j, d in enumerate(
                 batch_choices(weights, seed=cfg.seed, rank=cfg.rank, batch=b, batch_size=cfg.batch_size)
             ):
                 ds = soup.datasets[d]
-                rng = None
-                if cfg.train:
-                    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _TAG_AUGMENT, cfg.rank, b, j]))
-                rngs.append(rng)
-                urls.append(self._fill(arr, j, int(d), cursors[d], faults, layout, rng, space_index[d], ds, None))
+                row = None if draws is None else {v: draws[v][j] for v in layout.views}
+                urls.append(self._fill(arr, j, int(d), cursors[d], faults, layout, row, space_index[d], ds, None))
             if table is not None:
                 # Values are checked for the whole batch at once; a bad row is counted and refilled
                 # with the dataset's next sample (checked alone, as it comes).
@@ -214,7 +220,8 @@ class SoupStream(torch.utils.data.IterableDataset):
                     e = row_fault(arr, j, table, where=f"dataset {ds.name} sample {arr['key'][j].split('/', 1)[1]}")
                     faults[e.reason] = faults.get(e.reason, 0) + 1
                     _warn_once(urls[j], f"skipping bad sample in {urls[j]}: {e}")
-                    self._fill(arr, j, d, cursors[d], faults, layout, rngs[j], space_index[d], ds, bounds[d])
+                    row = None if draws is None else {v: draws[v][j] for v in layout.views}
+                    self._fill(arr, j, d, cursors[d], faults, layout, row, space_index[d], ds, bounds[d])
             batch = cast(StreamedBatch, finish_batch(arr))
             batch["_stream"] = {
                 "logical": logical,
@@ -234,7 +241,7 @@ class SoupStream(torch.utils.data.IterableDataset):
         cursor: _Cursor,
         faults: dict[str, int],
         layout: Layout,
-        rng: np.random.Generator | None,
+        draws: dict[str, AugmentParams] | None,
         space_index: int,
         ds: SoupDataset,
         bounds: ValueBounds | None,
@@ -263,7 +270,7 @@ class SoupStream(torch.utils.data.IterableDataset):
                     action_dim=ds.action_dim,
                     proprio_dim=ds.proprio_dim,
                     control_hz=float(ds.control_hz),
-                    rng=rng,
+                    draws=draws,
                 )
                 return url
             except SampleError as e:
