@@ -93,6 +93,24 @@ def jpeg_rgbx(data: bytes | bytearray | memoryview, draft_wh: tuple[int, int] | 
     return px if px.shape == (oh, ow, 4) else None
 
 
+def jpeg_rgb_into(data: bytes | bytearray | memoryview, out: np.ndarray) -> bool:
+    """Decode a JPEG with simplejpeg straight into ``out`` (uint8 ``[H, W, 3]``, C-contiguous, the
+    JPEG's own size): True when done (Pillow's pixels, as :func:`jpeg_rgbx`); False where Pillow has
+    to decode it or the size differs (``out`` may then be partly written)."""
+    sj = _simplejpeg
+    if sj is None or bytes(data[:2]) != _SOI:
+        return False
+    assert out.dtype == np.uint8 and out.flags.c_contiguous and out.flags.writeable, "a writable uint8 C-order array"
+    try:
+        h, w, colourspace, _ = sj.decode_jpeg_header(data)
+        if colourspace not in _FAST_COLOURSPACES or out.shape != (h, w, 3):
+            return False
+        sj.decode_jpeg(data, "RGB", buffer=out)
+    except ValueError:  # damaged, or a warning strict mode refuses: Pillow decides
+        return False
+    return True
+
+
 def rgbx_image(px: np.ndarray) -> Image.Image:
     """An RGB Pillow image of the ``[H, W, 4]`` RGBX array: one plain copy, as Pillow keeps RGB as
     RGBX (``frombuffer`` would map the array without a copy, but as mode RGBX)."""

@@ -16,7 +16,7 @@ from PIL import Image
 
 from flower_data import images
 from flower_data.skip_reasons import SkipReason
-from flower_data.streaming.decode import SampleError, decode_jpeg, decode_rgbx, to_chw
+from flower_data.streaming.decode import SampleError, decode_into, decode_rgbx
 from flower_data.synth.photo import frames as photo_frames
 from tests.helpers.soup_factory import Spec, make_soup
 
@@ -186,15 +186,30 @@ def test_loader_batches_are_the_same_without_simplejpeg(tmp_path: Path, monkeypa
             np.testing.assert_array_equal(a, b)
 
 
-def test_rgbx_rows_and_images_give_the_same_planes() -> None:
-    data = _jpeg(_scene(40, 56), quality=90)
-    px = decode_rgbx(data, (40, 56), where="t")
-    ref = _pillow(data).transpose(2, 0, 1)
-    for src in (px, decode_jpeg(data, (40, 56), where="t"), images.rgbx_image(px)):
-        out = np.zeros((3, 40, 56), np.uint8)
-        to_chw(src, out)
-        np.testing.assert_array_equal(out, ref)
-    assert images.rgbx_image(px).mode == "RGB"
+def test_decode_into_a_batch_row_gives_pillows_pixels() -> None:
+    """decode_into writes a row of a channels-last batch buffer (its [B, 3, h, w] view, as
+    batch.empty_batch lays it out): the pixels Pillow decodes, for colour and grey JPEGs through
+    simplejpeg and for CMYK and PNG through Pillow; a JPEG of another size or a damaged one is a
+    SampleError with its reason."""
+    buf = np.zeros((2, 40, 56, 3), np.uint8)
+    rows = buf.transpose(0, 3, 1, 2)  # what the batch's arrays are: [B, 3, h, w] over [B, h, w, 3]
+    scene = _scene(40, 56)
+    grey = io.BytesIO()
+    Image.fromarray(scene).convert("L").save(grey, format="JPEG", quality=90)
+    cmyk, png = io.BytesIO(), io.BytesIO()
+    Image.fromarray(scene).convert("CMYK").save(cmyk, format="JPEG", quality=95)
+    Image.fromarray(scene).save(png, format="PNG")
+    for data in (_jpeg(scene, quality=90), grey.getvalue(), cmyk.getvalue(), png.getvalue()):
+        buf[:] = 7
+        decode_into(data, rows[1].transpose(1, 2, 0), where="t")
+        np.testing.assert_array_equal(rows[1], _pillow(data).transpose(2, 0, 1))
+        assert (buf[0] == 7).all()  # the other row is untouched
+    with pytest.raises(SampleError) as e:
+        decode_into(_jpeg(_scene(40, 40), quality=90), rows[0].transpose(1, 2, 0), where="t")
+    assert e.value.reason == SkipReason.WRONG_SHAPE
+    with pytest.raises(SampleError) as e:
+        decode_into(_jpeg(scene, quality=90)[:300], rows[0].transpose(1, 2, 0), where="t")
+    assert e.value.reason == SkipReason.BAD_JPEG
 
 
 def test_the_build_encodes_with_pillow() -> None:

@@ -180,7 +180,9 @@ def test_worker_batches_equal_in_process_batches_in_one_buffer(soup: Soup) -> No
             for t0, t1 in [(x[k][view], v[view]) for view in v] if isinstance(v, dict) else [(x[k], v)]:
                 if isinstance(t1, torch.Tensor):
                     assert torch.equal(t0, t1), k
-                    assert t1.is_contiguous(), k
+                    # dense; the pixels channels-last, the order the decoder writes them (empty_batch)
+                    fmt = torch.channels_last if k == "images" else torch.contiguous_format
+                    assert t1.is_contiguous(memory_format=fmt), k
                     tensors.append(t1)
         assert len({t.untyped_storage().data_ptr() for t in tensors}) == 1
         assert not y["image_mask"]["wrist"].all()  # the fixture mixes in a dataset without a wrist view

@@ -20,11 +20,10 @@ import numpy as np
 import torch
 from PIL import Image
 
-from flower_data.images import rgbx_image
 from flower_data.shards import ShardSample
 from flower_data.skip_reasons import SkipReason
 from flower_data.streaming.augment import AugmentParams, augment, packed
-from flower_data.streaming.decode import SampleError, decode_rgbx, to_chw
+from flower_data.streaming.decode import SampleError, decode_into, decode_jpeg
 
 
 class Batch(TypedDict):
@@ -161,6 +160,10 @@ def empty_batch(
 ) -> dict[str, Any]:
     """One batch to fill: numpy views (images [B, 3, h, w]) of a single torch buffer.
 
+    An image view's pixels lie in the buffer channels-last, [B, h, w, 3], the order a JPEG decoder
+    writes them (``fill_row`` decodes straight into a row); its tensor and array are the [B, 3, h, w]
+    view of that memory (strides (h·w·3, 1, w·3, 3)). The model makes it contiguous on its device.
+
     All arrays of a batch live in one storage, so handing the batch from a worker process to the
     main process passes one shared-memory file instead of one per array (each costs a round trip to
     the worker's fd server). ``shared`` allocates it in shared memory directly (in a DataLoader
@@ -177,8 +180,11 @@ def empty_batch(
     tensors |= {k: {} for k in AUGMENT_KEYS if layout.augment_params}
     for off, (key, view, shape, dtype) in zip(offsets, specs, strict=True):
         n = math.prod(shape) * dtype.itemsize
-        t = buf[off : off + n].view(dtype).view(shape)
-        if key != "images":
+        if key == "images":
+            b, c, h, w = shape
+            t = buf[off : off + n].view(b, h, w, c).permute(0, 3, 1, 2)
+        else:
+            t = buf[off : off + n].view(dtype).view(shape)
             t.zero_()
         if view is None:
             tensors[key] = t
@@ -208,8 +214,9 @@ def fill_row(
     control_hz: float,
     draws: Mapping[str, AugmentParams] | None,
 ) -> None:
-    """Decode sample ``s`` into row ``j``, augmented by ``draws`` (per view; None: not augmented);
-    raises SampleError before writing anything on a bad sample."""
+    """Decode sample ``s`` into row ``j``, augmented by ``draws`` (per view; None: not augmented).
+    A bad sample raises SampleError, possibly after some of its pixels are in the row: the caller
+    then fills the row, whole, with another sample."""
     where = f"dataset {dataset_name} sample {s.key}"
     if s.actions.shape != (layout.horizon, action_dim):
         raise SampleError(
@@ -218,24 +225,24 @@ def fill_row(
         )
     if s.proprio is not None and s.proprio.shape != (proprio_dim,):
         raise SampleError(SkipReason.WRONG_SHAPE, f"{where}: proprio {list(s.proprio.shape)}, expected [{proprio_dim}]")
-    images: dict[str, Image.Image | np.ndarray] = {}
+    augmented: dict[str, Image.Image] = {}
     shipped: dict[str, AugmentParams] = {}
     for v in layout.views:
         if v in s.images:
-            px = decode_rgbx(s.images[v], layout.image_size, where=f"{where} view {v}")
-            if draws is None:
-                images[v] = px  # RGBX words straight into the planes (to_chw)
-            elif layout.augment_params:  # the same draw, applied by the trainer on its device
-                images[v], shipped[v] = px, draws[v]
-            else:
-                images[v] = augment(rgbx_image(px), draws[v])
+            at = f"{where} view {v}"
+            if draws is not None and not layout.augment_params:
+                augmented[v] = augment(decode_jpeg(s.images[v], layout.image_size, where=at), draws[v])
+            else:  # decoded straight into the row's pixels; the draw, if any, goes to the trainer's device
+                decode_into(s.images[v], batch["images"][v][j].transpose(1, 2, 0), where=at)
+                if draws is not None:
+                    shipped[v] = draws[v]
     for v in layout.views:
-        got = images.get(v)
-        if got is None:
+        if v not in s.images:
             batch["images"][v][j] = 0  # the buffer is not zeroed (see empty_batch)
             batch["image_mask"][v][j] = False
         else:
-            to_chw(got, batch["images"][v][j])
+            if v in augmented:
+                batch["images"][v][j].transpose(1, 2, 0)[...] = np.asarray(augmented[v])
             batch["image_mask"][v][j] = True
         if layout.augment_params:
             batch["augment_box"][v][j], batch["augment_colour"][v][j] = packed(shipped.get(v), *layout.image_size)

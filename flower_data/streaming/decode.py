@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from flower_data.images import jpeg_rgbx, rgbx_image
+from flower_data.images import jpeg_rgb_into, jpeg_rgbx, rgbx_image
 from flower_data.shards import ShardFormatError, ShardSample, decode_sample
 from flower_data.skip_reasons import SkipReason
 
@@ -195,18 +195,10 @@ def decode_jpeg(data: bytes, size: tuple[int, int], *, where: str) -> Image.Imag
     return rgbx_image(decode_rgbx(data, size, where=where))
 
 
-def to_chw(img: Image.Image | np.ndarray, out: np.ndarray) -> None:
-    """Write an RGB image, or the RGBX array :func:`decode_rgbx` gives, into ``out`` (uint8 [3, h, w]).
-
-    Pillow keeps RGB as 4-byte RGBX pixels: exporting them as they are is a plain copy (RGB export
-    packs every pixel), and as little-endian 32-bit words the channels are the low three bytes, so
-    three shift-and-truncate copies make the planes, cheaper than ``np.asarray(img)`` and a strided
-    transpose. An RGBX array is such words already (no export)."""
-    h, w = out.shape[1:]
-    if isinstance(img, np.ndarray):
-        px = np.ascontiguousarray(img).view("<u4").reshape(h, w)
-    else:
-        px = np.frombuffer(img.tobytes("raw", "RGBX"), dtype="<u4").reshape(h, w)
-    out[0] = px  # assignment to uint8 keeps the low byte
-    out[1] = px >> 8
-    out[2] = px >> 16
+def decode_into(data: bytes, out: np.ndarray, *, where: str) -> None:
+    """Decode a JPEG of exactly ``out``'s size into ``out`` (uint8 ``[h, w, 3]``, C-contiguous: a
+    batch row's pixels, see ``batch.empty_batch``); SampleError otherwise, with ``out`` then possibly
+    partly written. simplejpeg decodes straight into it where it can (Pillow's pixels), else
+    :func:`decode_rgbx` (Pillow alone decides that a JPEG is damaged) and one copy."""
+    if not jpeg_rgb_into(data, out):
+        out[...] = decode_rgbx(data, out.shape[:2], where=where)[:, :, :3]

@@ -203,7 +203,8 @@ class FlorenceVLM(nn.Module):
         for img_B3hw in images:
             if img_B3hw.dtype != torch.uint8:
                 raise ValueError(f"images must be uint8 [B, 3, h, w], got {img_B3hw.dtype}")
-            x = img_B3hw.to(self.pixel_mean.device).float().div_(255.0)
+            # contiguous: a loader batch's pixels lie channels-last (flower_data.streaming.batch.empty_batch)
+            x = img_B3hw.to(self.pixel_mean.device).contiguous().float().div_(255.0)
             x = ((x - self.pixel_mean) / self.pixel_std).to(dtype)
             feats = self.vision_tower(x).last_hidden_state
             per_view.append(self.projector(feats))
