@@ -399,3 +399,36 @@ def test_a_killed_driver_takes_its_local_ray_down(tmp_path: Path) -> None:
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGKILL)
         shutil.rmtree(temp, ignore_errors=True)
+
+
+class _RecordingExecutor(LocalExecutor):
+    """LocalExecutor that records the items of each pass in the order they are handed to it."""
+
+    def __init__(self) -> None:
+        self.passes: dict[str, list[Any]] = {}
+
+    def map(self, fn: Any, ctx: BuildContext, items: Any, desc: str) -> Any:
+        self.passes[desc] = list(items)
+        return super().map(fn, ctx, items, desc)
+
+
+def test_write_tasks_go_out_longest_first_and_the_bytes_stay(soup_src: Path) -> None:
+    """The write pass hands its tasks over by decreasing sample count (so workers run out of work
+    together); results are mapped back to their plans, so the output is the plan-order build's."""
+    rec = _RecordingExecutor()
+    build(soup_src, soup_src / "a", executor=rec)
+    sizes = [p.samples + p.val_samples for p in rec.passes["write"]]
+    assert sizes == sorted(sizes, reverse=True) and len(set(sizes)) > 1, sizes
+    ordinals = [(p.task.dataset, p.task.ordinal) for p in rec.passes["write"]]
+    assert ordinals != sorted(ordinals)  # not plan order for this soup: the test sees the reordering
+    ref = soup_src / "ref"
+    build(soup_src, ref, executor=_ReversingExecutor())  # any order of running and finishing
+    assert tree_digest(soup_src / "a") == tree_digest(ref)
+
+
+class _ReversingExecutor(LocalExecutor):
+    """Runs a pass's tasks last to first (results yielded with their positions, as Ray may)."""
+
+    def map(self, fn: Any, ctx: BuildContext, items: Any, desc: str) -> Any:
+        for i in reversed(range(len(items))):
+            yield i, fn(ctx, items[i])

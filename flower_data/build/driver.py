@@ -180,7 +180,11 @@ def run_build(
         write_json_atomic(ledger_path(out, n), {"dataset": n, "shards": sorted(found.owned[n] | planned[n])})
     records: dict[int, dict[str, Any]] = {}
     phases["statistics"] = time.perf_counter() - t_start - sum(phases.values())
-    for i, rec in executor.map(timed_write_task, ctx, plans, "write"):
+    # Longest tasks first (by the samples the statistics pass counted): the last to start are the
+    # short ones, so the workers run out of work together instead of one finishing a long task alone.
+    order = sorted(range(len(plans)), key=lambda i: -(plans[i].samples + plans[i].val_samples))
+    for k, rec in executor.map(timed_write_task, ctx, [plans[i] for i in order], "write"):
+        i = order[k]
         records[i] = rec
         merged[plans[i].task.dataset].add_written(plans[i].task.ordinal, rec)
         peak_rss = max(peak_rss, int(rec.get("peak_rss_kib", 0)))
