@@ -47,11 +47,30 @@ def sample_augment(rng: np.random.Generator, h: int, w: int) -> AugmentParams:
 
 
 def sample_augment_batch(rng: np.random.Generator, n: int, h: int, w: int) -> list[AugmentParams]:
+    """:func:`draw_arrays`, one :class:`AugmentParams` per row (what the worker's Pillow path applies)."""
+    box, colour = draw_arrays(rng, n, h, w)
+    return [params_of(b, c) for b, c in zip(box, colour, strict=True)]
+
+
+def params_of(box: np.ndarray, colour: np.ndarray) -> AugmentParams:
+    """The :class:`AugmentParams` of one row of :func:`draw_arrays` (the inverse of :func:`packed`)."""
+    return AugmentParams(
+        box=(int(box[0]), int(box[1]), int(box[2]), int(box[3])),
+        brightness=float(colour[0]),
+        contrast=float(colour[1]),
+        saturation=float(colour[2]),
+        hue=float(colour[3]),
+        order=(int(colour[4]), int(colour[5]), int(colour[6]), int(colour[7])),
+    )
+
+
+def draw_arrays(rng: np.random.Generator, n: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     """``n`` draws of crop and colour parameters, array by array from one generator (the loader
-    takes one per batch and view, not one per image). The crop is torchvision's RandomResizedCrop
-    rule: the first of 10 tries (area CROP_SCALE of the image, aspect ratio CROP_RATIO, rounded)
-    that fits, else the whole image; the colour factors are uniform in their ranges, the order of
-    the four colour ops a random permutation."""
+    takes one per batch and view, not one per image), as a batch ships them: the boxes (left, top,
+    right, bottom; float64 [n, 4]) and the colour vectors of :data:`COLOUR_FIELDS` (float64 [n, 8]).
+    The crop is torchvision's RandomResizedCrop rule: the first of 10 tries (area CROP_SCALE of the
+    image, aspect ratio CROP_RATIO, rounded) that fits, else the whole image; the colour factors are
+    uniform in their ranges, the order of the four colour ops a random permutation."""
     target = h * w * rng.uniform(*CROP_SCALE, size=(n, 10))
     ratio = np.exp(rng.uniform(math.log(CROP_RATIO[0]), math.log(CROP_RATIO[1]), size=(n, 10)))
     cws, chs = np.rint(np.sqrt(target * ratio)).astype(np.int64), np.rint(np.sqrt(target / ratio)).astype(np.int64)
@@ -63,17 +82,8 @@ def sample_augment_batch(rng: np.random.Generator, n: int, h: int, w: int) -> li
     bright = rng.uniform(1 - BRIGHTNESS, 1 + BRIGHTNESS, n)
     contrast, saturation, hue = rng.uniform(*CONTRAST, n), rng.uniform(*SATURATION, n), rng.uniform(-HUE, HUE, n)
     order = rng.permuted(np.tile(np.arange(4), (n, 1)), axis=1)
-    return [
-        AugmentParams(
-            box=(int(x0[i]), int(y0[i]), int(x0[i] + cw[i]), int(y0[i] + ch[i])),
-            brightness=float(bright[i]),
-            contrast=float(contrast[i]),
-            saturation=float(saturation[i]),
-            hue=float(hue[i]),
-            order=tuple(int(k) for k in order[i]),
-        )
-        for i in range(n)
-    ]
+    box = np.stack([x0, y0, x0 + cw, y0 + ch], axis=1).astype(np.float64)
+    return box, np.concatenate([np.stack([bright, contrast, saturation, hue], axis=1), order], axis=1)
 
 
 _LUMA = np.array([0.299, 0.587, 0.114])

@@ -24,7 +24,7 @@ import torch.utils.data
 
 from flower_data.shards import RawSample
 from flower_data.soup import SoupDataset, SoupIndex, load_soup
-from flower_data.streaming.augment import AugmentParams, sample_augment_batch
+from flower_data.streaming.augment import AugmentParams, draw_arrays, params_of
 from flower_data.streaming.batch import (
     Batch,
     BufferRing,
@@ -83,12 +83,22 @@ def _layout(soup: SoupIndex, cfg: LoaderConfig) -> Layout:
     )
 
 
-def augment_draws(cfg: LoaderConfig, layout: Layout, batch: int) -> dict[str, list[AugmentParams]]:
-    """The augmentation draws of this rank's batch ``batch``: per view, one per row, all from one
-    generator seeded by (seed, rank, batch), so a resumed loader draws them again, the same."""
+def augment_draws(cfg: LoaderConfig, layout: Layout, batch: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The augmentation draws of this rank's batch ``batch`` as a batch ships them (``draw_arrays``:
+    boxes [B, 4], colour vectors [B, 8]) per view, all from one generator seeded by (seed, rank,
+    batch), so a resumed loader draws them again, the same."""
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _TAG_AUGMENT, cfg.rank, batch]))
     h, w = layout.image_size
-    return {v: sample_augment_batch(rng, cfg.batch_size, h, w) for v in layout.views}
+    return {v: draw_arrays(rng, cfg.batch_size, h, w) for v in layout.views}
+
+
+def _row_draws(
+    draws: dict[str, tuple[np.ndarray, np.ndarray]] | None, layout: Layout, j: int
+) -> dict[str, AugmentParams] | None:
+    """Row ``j``'s draws for the worker to apply; None where there are none or the device applies them."""
+    if draws is None or layout.augment_params:
+        return None
+    return {v: params_of(draws[v][0][j], draws[v][1][j]) for v in layout.views}
 
 
 def _bounds(ds: SoupDataset) -> ValueBounds:
@@ -209,7 +219,7 @@ class SoupStream(torch.utils.data.IterableDataset):
                 batch_choices(weights, seed=cfg.seed, rank=cfg.rank, batch=b, batch_size=cfg.batch_size)
             ):
                 ds = soup.datasets[d]
-                row = None if draws is None else {v: draws[v][j] for v in layout.views}
+                row = _row_draws(draws, layout, j)
                 urls.append(self._fill(arr, j, int(d), cursors[d], faults, layout, row, space_index[d], ds, None))
             if table is not None:
                 # Values are checked for the whole batch at once; a bad row is counted and refilled
@@ -220,8 +230,24 @@ class SoupStream(torch.utils.data.IterableDataset):
                     e = row_fault(arr, j, table, where=f"dataset {ds.name} sample {arr['key'][j].split('/', 1)[1]}")
                     faults[e.reason] = faults.get(e.reason, 0) + 1
                     _warn_once(urls[j], f"skipping bad sample in {urls[j]}: {e}")
-                    row = None if draws is None else {v: draws[v][j] for v in layout.views}
-                    self._fill(arr, j, d, cursors[d], faults, layout, row, space_index[d], ds, bounds[d])
+                    self._fill(
+                        arr,
+                        j,
+                        d,
+                        cursors[d],
+                        faults,
+                        layout,
+                        _row_draws(draws, layout, j),
+                        space_index[d],
+                        ds,
+                        bounds[d],
+                    )
+            if draws is not None and layout.augment_params:
+                # Shipped for the trainer's device, whole arrays at once; a row without the view
+                # keeps the identity draw fill_row gave it.
+                for v, (box, colour) in draws.items():
+                    has = arr["image_mask"][v]
+                    arr["augment_box"][v][has], arr["augment_colour"][v][has] = box[has], colour[has]
             batch = cast(StreamedBatch, finish_batch(arr))
             batch["_stream"] = {
                 "logical": logical,
