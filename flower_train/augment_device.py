@@ -1,7 +1,7 @@
 """The loader's training augmentation applied to a whole batch on the trainer's device (``run.augment_on="device"``).
 
 With ``augment_on="device"`` the loader's workers draw each image's parameters exactly as they
-would to augment it (flower_data.streaming.loader.augment_draws, the same generator and numbers),
+would to augment it (flower_data.streaming.augment.batch_draws, the same generator and numbers),
 leave the image as decoded and ship the draw in the batch (``augment_box``, ``augment_colour``:
 flower_data.streaming.batch.DeviceAugmentBatch). :func:`augment_batch` applies the draws here, as
 batched tensor ops on the batch's device (the GPU when there is one), before the forward pass.

@@ -24,6 +24,7 @@ from PIL import Image
 
 import flower_data.streaming.batch as batch_module
 from flower_data.streaming import FlowerLoader, make_loader
+from flower_data.streaming.augment import TAG_AUGMENT as _TAG_AUGMENT
 from flower_data.streaming.augment import (
     AugmentParams,
     augment,
@@ -32,7 +33,6 @@ from flower_data.streaming.augment import (
     sample_augment,
     sample_augment_batch,
 )
-from flower_data.streaming.loader import _TAG_AUGMENT
 from flower_train import augment_device
 from flower_train.augment_device import augment_batch, augment_images
 from tests.helpers.soup_factory import Soup, Spec, make_soup

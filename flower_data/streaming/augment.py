@@ -10,6 +10,7 @@ matrix conversion. docs/streaming.md, Augmentation, says where this differs from
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,25 @@ class AugmentParams:
 def sample_augment(rng: np.random.Generator, h: int, w: int) -> AugmentParams:
     """One draw of crop and colour parameters (:func:`sample_augment_batch` of one)."""
     return sample_augment_batch(rng, 1, h, w)[0]
+
+
+#: Seed word of the augmentation draws (``batch_draws``).
+TAG_AUGMENT = 0x617567
+
+
+def batch_draws(
+    seed: int, rank: int, batch: int, n: int, views: Sequence[str], size: tuple[int, int]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The augmentation draws of a rank's batch as a batch ships them (:func:`draw_arrays` of ``n``
+    rows of ``size`` = (h, w) per view, in order), all from one generator seeded by (seed, rank,
+    batch): a resumed loader draws them again, the same."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, TAG_AUGMENT, rank, batch]))
+    return {v: draw_arrays(rng, n, size[0], size[1]) for v in views}
+
+
+def row_params(draws: Mapping[str, tuple[np.ndarray, np.ndarray]], j: int) -> dict[str, AugmentParams]:
+    """Row ``j`` of :func:`batch_draws`, per view, for the worker to apply."""
+    return {v: params_of(box[j], colour[j]) for v, (box, colour) in draws.items()}
 
 
 def sample_augment_batch(rng: np.random.Generator, n: int, h: int, w: int) -> list[AugmentParams]:

@@ -18,13 +18,12 @@ from collections.abc import Iterator, Sequence
 from dataclasses import replace
 from typing import Any, Literal, cast
 
-import numpy as np
 import torch
 import torch.utils.data
 
 from flower_data.shards import RawSample
 from flower_data.soup import SoupDataset, SoupIndex, load_soup
-from flower_data.streaming.augment import AugmentParams, draw_arrays, params_of
+from flower_data.streaming.augment import AugmentParams, batch_draws, row_params
 from flower_data.streaming.batch import (
     Batch,
     BufferRing,
@@ -55,7 +54,6 @@ log = logging.getLogger("flower_data.streaming")
 
 STATE_FORMAT = "flower-loader-state"
 STATE_VERSION = 1
-_TAG_AUGMENT = 0x617567
 _warned_shards: set[str] = set()  # per process: warn once per shard
 
 
@@ -81,24 +79,6 @@ def _layout(soup: SoupIndex, cfg: LoaderConfig) -> Layout:
         max_proprio_dim=soup.max_proprio_dim,
         augment_params=cfg.train and cfg.augment_on == "device",
     )
-
-
-def augment_draws(cfg: LoaderConfig, layout: Layout, batch: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """The augmentation draws of this rank's batch ``batch`` as a batch ships them (``draw_arrays``:
-    boxes [B, 4], colour vectors [B, 8]) per view, all from one generator seeded by (seed, rank,
-    batch), so a resumed loader draws them again, the same."""
-    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _TAG_AUGMENT, cfg.rank, batch]))
-    h, w = layout.image_size
-    return {v: draw_arrays(rng, cfg.batch_size, h, w) for v in layout.views}
-
-
-def _row_draws(
-    draws: dict[str, tuple[np.ndarray, np.ndarray]] | None, layout: Layout, j: int
-) -> dict[str, AugmentParams] | None:
-    """Row ``j``'s draws for the worker to apply; None where there are none or the device applies them."""
-    if draws is None or layout.augment_params:
-        return None
-    return {v: params_of(draws[v][0][j], draws[v][1][j]) for v in layout.views}
 
 
 def _bounds(ds: SoupDataset) -> ValueBounds:
@@ -213,13 +193,17 @@ class SoupStream(torch.utils.data.IterableDataset):
         while True:
             slot, buffer = ring.take(b) if ring is not None else (-1, None)
             arr = empty_batch(layout, cfg.batch_size, shared=shared, buffer=buffer)
-            draws = augment_draws(cfg, layout, b) if cfg.train else None
+            draws = (
+                batch_draws(cfg.seed, cfg.rank, b, cfg.batch_size, layout.views, layout.image_size)
+                if cfg.train
+                else None
+            )
             urls: list[str] = []
             for j, d in enumerate(
                 batch_choices(weights, seed=cfg.seed, rank=cfg.rank, batch=b, batch_size=cfg.batch_size)
             ):
                 ds = soup.datasets[d]
-                row = _row_draws(draws, layout, j)
+                row = None if draws is None or layout.augment_params else row_params(draws, j)
                 urls.append(self._fill(arr, j, int(d), cursors[d], faults, layout, row, space_index[d], ds, None))
             if table is not None:
                 # Values are checked for the whole batch at once; a bad row is counted and refilled
@@ -237,7 +221,7 @@ class SoupStream(torch.utils.data.IterableDataset):
                         cursors[d],
                         faults,
                         layout,
-                        _row_draws(draws, layout, j),
+                        None if draws is None or layout.augment_params else row_params(draws, j),
                         space_index[d],
                         ds,
                         bounds[d],
