@@ -22,7 +22,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +36,7 @@ from flower_data.soup import load_soup
 from flower_data.standardize import standardize
 from tests.helpers.build_helpers import ref_chunks, ref_normalize, tree_digest
 from tests.helpers.factories import DEMO_EPISODES, DEMO_MANIFEST, DEMO_SEED
+from tests.helpers.ray_job import submit, wait_for_dashboard
 
 pytestmark = pytest.mark.slow
 
@@ -85,16 +85,7 @@ def job_soup(demo_twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     )
     url = f"http://127.0.0.1:{dash}"
     try:
-        deadline = time.time() + 120
-        while True:
-            try:
-                req = urllib.request.Request(f"{url}/api/version", headers={"Authorization": f"Bearer {token}"})
-                urllib.request.urlopen(req, timeout=2).close()
-                break
-            except OSError:
-                if time.time() > deadline or head.poll() is not None:
-                    raise RuntimeError("the test's Ray head did not come up") from None
-                time.sleep(1)
+        wait_for_dashboard(url, token, head, "the test's Ray head")
         # Token authentication is on: a wrong token is refused.
         refused = subprocess.run(
             [str(BIN / "ray"), "job", "list", "--address", url],
@@ -103,15 +94,9 @@ def job_soup(demo_twins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
             timeout=120,
         )
         assert refused.returncode != 0
-        cmd = [str(BIN / "ray"), "job", "submit", "--address", url, "--working-dir", "."]
-        cmd += ["--", "python", "pipelines/build_soup.py", "--manifest", "manifests/demo.yaml"]
-        cmd += ["--data-root", str(demo_twins), "--output", str(out), *BUILD_ARGS]
-        for attempt in range(5):
-            job = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-            # A head that just came up may not have its job agent yet: refused before any job exists.
-            if job.returncode == 0 or "No available agent" not in job.stdout + job.stderr or attempt == 4:
-                break
-            time.sleep(5)
+        build = ["python", "pipelines/build_soup.py", "--manifest", "manifests/demo.yaml"]
+        build += ["--data-root", str(demo_twins), "--output", str(out), *BUILD_ARGS]
+        job = submit(url, build, env=env, timeout=600)
         assert job.returncode == 0, job.stdout[-4000:] + job.stderr[-4000:]
         assert "succeeded" in job.stdout + job.stderr
         assert "soup index:" in job.stdout

@@ -26,10 +26,10 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
+from tests.helpers.ray_job import submit, wait_for_dashboard
 from tests.helpers.s3 import S3Server
 
 REPO = Path(__file__).resolve().parents[2]
@@ -90,16 +90,7 @@ def main(twins: str, workdir: str, build_args: list[str]) -> dict[str, Any]:
         logs = open(work / "ray.log", "ab")  # noqa: SIM115  (the children hold it)
         procs.append(subprocess.Popen(head, env=node_env, stdout=logs, stderr=logs, start_new_session=True))
         url = f"http://127.0.0.1:{DASH}"
-        deadline = time.time() + 120
-        while True:
-            try:
-                req = urllib.request.Request(f"{url}/api/version", headers={"Authorization": f"Bearer {token}"})
-                urllib.request.urlopen(req, timeout=2).close()
-                break
-            except OSError:
-                if time.time() > deadline or procs[0].poll() is not None:
-                    raise RuntimeError("the Ray head did not come up") from None
-                time.sleep(1)
+        wait_for_dashboard(url, token, procs[0], "the Ray head")
         worker = [str(BIN / "ray"), "start", "--address", f"127.0.0.1:{GCS}", "--temp-dir", worker_tmp, *common]
         procs.append(subprocess.Popen(worker, env=node_env, stdout=logs, stderr=logs, start_new_session=True))
         logs.close()
@@ -109,17 +100,11 @@ def main(twins: str, workdir: str, build_args: list[str]) -> dict[str, Any]:
                 raise RuntimeError("the second Ray node did not join")
             time.sleep(2)
 
-        cmd = [str(BIN / "ray"), "job", "submit", "--address", url, "--working-dir", "."]
-        cmd += ["--", "python", "pipelines/build_soup.py", "--manifest", "manifests/demo.yaml"]
-        cmd += ["--data-root", "s3://flower/cluster/twins", "--output", "s3://flower/cluster/soup"]
-        cmd += ["--task-resource", "flower_build=1", *build_args]
-        for attempt in range(5):
-            job = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
-            log = job.stdout + job.stderr
-            # A head that just came up may not have its job agent yet: refused before any job exists.
-            if job.returncode == 0 or "No available agent" not in log or attempt == 4:
-                break
-            time.sleep(5)
+        build = ["python", "pipelines/build_soup.py", "--manifest", "manifests/demo.yaml"]
+        build += ["--data-root", "s3://flower/cluster/twins", "--output", "s3://flower/cluster/soup"]
+        build += ["--task-resource", "flower_build=1", *build_args]
+        job = submit(url, build, env=env, timeout=1200)
+        log = job.stdout + job.stderr
 
         code = (
             "import json, sys; from ray.util.state import list_tasks; "
