@@ -30,7 +30,16 @@ from flower_data import atomic, synth
 from flower_data.build.executors import LocalExecutor
 from flower_data.build.plan import BuildContext, BuildError
 from flower_data.sources import READERS
-from tests.helpers.build_helpers import REPO, FakeSource, fake_build, fake_main, fake_soup, load_build_soup, tree_digest
+from tests.helpers.build_helpers import (
+    REPO,
+    FakeSource,
+    fake_build,
+    fake_main,
+    fake_soup,
+    kitchen_manifest,
+    load_build_soup,
+    tree_digest,
+)
 
 build_soup = load_build_soup()
 
@@ -320,24 +329,6 @@ def test_a_cluster_without_a_node_that_fits_a_task_is_refused(
 
 # ---------------------------------------------------------------- a killed driver's local Ray
 
-KITCHEN_MANIFEST = """\
-name: kitchen
-chunk_length: 20
-image_size: [224, 224]
-seed: 0
-datasets:
-  - name: real_kitchen_lang
-    weight: 1
-    source: {{format: zarr, path: "{root}/real_kitchen_lang.zarr"}}
-    robot_type: Franka Panda
-    action_space: joint_pos
-    control_hz: 6
-    standardize: kitchen
-    images: {{primary: image_top}}
-    proprio: joint_state
-    language: language_instruction
-"""
-
 
 def _procs(sid: int, mark: str) -> dict[int, bytes]:
     """Live (not zombie) processes of session ``sid``, or whose command line holds ``mark`` (the
@@ -360,7 +351,7 @@ def _procs(sid: int, mark: str) -> dict[int, bytes]:
 def test_a_killed_driver_takes_its_local_ray_down(tmp_path: Path) -> None:
     root = tmp_path / "twins"
     synth.write("real_kitchen_lang", root, 4, 0)
-    (tmp_path / "kitchen.yaml").write_text(KITCHEN_MANIFEST.format(root=root))
+    (tmp_path / "kitchen.yaml").write_text(kitchen_manifest(root, H=20, size=224))
     temp = tempfile.mkdtemp(prefix="rk", dir="/tmp")  # short: Ray's socket paths have a length limit
     env = {**os.environ, "RAY_TMPDIR": temp, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
     env.pop("RAY_ADDRESS", None)

@@ -35,7 +35,16 @@ from flower_data.manifest import load_manifest
 from flower_data.shards import ShardSample
 from flower_data.soup import SoupIndex
 from flower_data.sources import READERS
-from tests.helpers.build_helpers import REPO, FakeSource, fake_build, fake_main, fake_soup, load_build_soup, tree_digest
+from tests.helpers.build_helpers import (
+    REPO,
+    FakeSource,
+    fake_build,
+    fake_main,
+    fake_soup,
+    kitchen_manifest,
+    load_build_soup,
+    tree_digest,
+)
 from tests.helpers.s3 import SECRET_KEY, S3Server
 
 #: Episodes of fake dataset arm_a that the build skips (both passes), so records carry skips too.
@@ -343,25 +352,6 @@ def test_output_locations_as_the_build_takes_them(tmp_path: Path, monkeypatch: p
     assert take("my:soup") == str(tmp_path / "my:soup")  # a colon alone is a local name
 
 
-KITCHEN_MANIFEST = """\
-name: kitchen
-chunk_length: 10
-image_size: [96, 96]
-seed: 0
-datasets:
-  - name: real_kitchen_lang
-    weight: 1
-    source: {{format: zarr, path: "{root}/real_kitchen_lang.zarr"}}
-    robot_type: Franka Panda
-    action_space: joint_pos
-    control_hz: 6
-    standardize: kitchen
-    images: {{primary: image_top}}
-    proprio: joint_state
-    language: language_instruction
-"""
-
-
 def _write_workers(sid: int) -> list[int]:
     """Pids of session ``sid`` running a write task (process title ``ray::flower_build_write``)."""
     found = []
@@ -382,7 +372,7 @@ def test_through_ray_a_killed_worker_gives_the_local_bytes_on_s3(tmp_path: Path,
     root = tmp_path / "twins"
     synth.write("real_kitchen_lang", root, 8, 0)
     manifest = tmp_path / "kitchen.yaml"
-    manifest.write_text(KITCHEN_MANIFEST.format(root=root))
+    manifest.write_text(kitchen_manifest(root, H=10, size=96))
     opts: dict[str, Any] = {"shard_size": 10, "max_episodes_per_task": 2, "seed": 0}
     run_build(load_manifest(manifest), BuildOptions(output=str(tmp_path / "local"), **opts), LocalExecutor(),
               log=lambda s: None)  # fmt: skip

@@ -33,6 +33,7 @@ from flower_train.evaluate import evaluate_batches, generator, preserved_rng, re
 from tests.helpers.build_helpers import (
     FAKE_DATA,
     FakeSource,
+    fake_manifest,
     fake_soup,
     make_episode,
     ref_chunks,
@@ -46,31 +47,6 @@ from tests.helpers.pretrain_helpers import finish, pretrain_args, records, run, 
 #: sha256 blanked: the manifest names tmp paths), digested as in `_golden`.
 GOLDEN_NO_VALIDATION = "283651d0a1ed2b036b4929aae3a5a78c9d8333ad077ee821aa930f8271188bd1"
 
-MANIFEST = """\
-name: val_soup
-chunk_length: 4
-image_size: [32, 32]
-seed: 3
-val_fraction: {val}
-datasets:
-  - name: arm_a
-    weight: 3
-    source: {{format: fake, path: "{pa}"}}
-    robot_type: Arm A
-    action_space: eef_delta
-    control_hz: 5
-    images: {{primary: image}}
-    proprio: state
-    language: language_instruction
-  - name: arm_b
-    weight: 1
-    source: {{format: fake, path: "{pb}"}}
-    robot_type: Arm B
-    action_space: joint_pos
-    control_hz: 10
-    images: {{primary: image}}
-    language: language_instruction{b_extra}
-"""
 A_EPISODES, B_EPISODES = 14, 8
 BAD_A = {2: "nan_action", 7: "undecodable_image"}  # one skip of each pass
 
@@ -94,7 +70,8 @@ def write_sources(tmp: Path, *, val: float = 0.3, b_val: float | None = 0.25, a_
     ]
     extra = "" if b_val is None else f"\n    val_fraction: {b_val}"
     path = tmp / "val.yaml"
-    path.write_text(MANIFEST.format(pa=pa, pb=pb, val=val, b_extra=extra))
+    text = fake_manifest(pa, pb, name="val_soup", H=4, image_size=(32, 32), top=f"\nval_fraction: {val}", b_extra=extra)
+    path.write_text(text)
     return path
 
 

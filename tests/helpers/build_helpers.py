@@ -127,10 +127,10 @@ def make_episode(
 
 
 MANIFEST = """\
-name: fake_soup
+name: {name}
 chunk_length: {H}
-image_size: [16, 20]
-seed: 3
+image_size: [{ih}, {iw}]
+seed: 3{top}
 datasets:
   - name: arm_a
     weight: 3
@@ -148,8 +148,24 @@ datasets:
     action_space: joint_pos
     control_hz: 10
     images: {{primary: image}}
-    language: language_instruction
+    language: language_instruction{b_extra}
 """
+
+
+def fake_manifest(
+    pa: str,
+    pb: str,
+    *,
+    name: str = "fake_soup",
+    H: int = 5,
+    image_size: tuple[int, int] = (16, 20),
+    top: str = "",
+    b_extra: str = "",
+) -> str:
+    """The two-dataset fake manifest over source paths ``pa`` (arm_a) and ``pb`` (arm_b); ``top`` and
+    ``b_extra`` are YAML lines added at the top level and to arm_b's entry."""
+    ih, iw = image_size
+    return MANIFEST.format(name=name, H=H, ih=ih, iw=iw, top=top, b_extra=b_extra, pa=pa, pb=pb)
 
 
 def fake_soup(tmp: Path, *, bad: dict[int, str] | None = None, all_bad_b: bool = False, H: int = 5) -> Path:
@@ -177,7 +193,7 @@ def fake_soup(tmp: Path, *, bad: dict[int, str] | None = None, all_bad_b: bool =
         for i in range(6)
     ]
     path = tmp / "fake.yaml"
-    path.write_text(MANIFEST.format(pa=pa, pb=pb, H=H))
+    path.write_text(fake_manifest(pa, pb, H=H))
     return path
 
 
@@ -255,3 +271,24 @@ def fake_main(tmp: Path, out: str | Path, *extra: str, capsys: Any, executor: An
     rc = load_build_soup().main(argv, executor=LocalExecutor() if executor == "local" else executor)
     got = capsys.readouterr()
     return rc, got.out, got.err
+
+
+def kitchen_manifest(root: str | Path, *, H: int, size: int) -> str:
+    """A manifest of the zarr kitchen twin under ``root`` (``synth.write``'s real_kitchen_lang.zarr)."""
+    return f"""\
+name: kitchen
+chunk_length: {H}
+image_size: [{size}, {size}]
+seed: 0
+datasets:
+  - name: real_kitchen_lang
+    weight: 1
+    source: {{format: zarr, path: "{root}/real_kitchen_lang.zarr"}}
+    robot_type: Franka Panda
+    action_space: joint_pos
+    control_hz: 6
+    standardize: kitchen
+    images: {{primary: image_top}}
+    proprio: joint_state
+    language: language_instruction
+"""
