@@ -29,9 +29,9 @@ from flower_data.streaming.augment import (
     AugmentParams,
     augment,
     colour_affine,
+    draw_arrays,
     packed,
     sample_augment,
-    sample_augment_batch,
 )
 from flower_train import augment_device
 from flower_train.augment_device import augment_batch, augment_images
@@ -159,10 +159,10 @@ def test_loader_ships_the_worker_draws_and_the_trainer_reproduces_its_batches(so
         assert all(torch.equal(wb[k], db[k]) for k in ("actions", "actions_valid", "proprio", "dataset"))
         # The worker's generator for (seed, rank, batch): per view, one draw per row.
         rng = np.random.default_rng(np.random.SeedSequence([3, _TAG_AUGMENT, 0, b]))
-        draws = {v: sample_augment_batch(rng, 8, h, w) for v in VIEWS}
+        draws = {v: draw_arrays(rng, 8, h, w) for v in VIEWS}  # per view in order, from one generator
         for j in range(8):
             for v in VIEWS:
-                want = packed(draws[v][j], h, w) if db["image_mask"][v][j] else identity
+                want = (draws[v][0][j], draws[v][1][j]) if db["image_mask"][v][j] else identity
                 missing += not db["image_mask"][v][j]
                 assert db["augment_box"][v][j].tolist() == list(want[0])
                 assert db["augment_colour"][v][j].tolist() == list(want[1])

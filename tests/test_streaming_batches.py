@@ -13,7 +13,7 @@ import torch
 from PIL import Image
 
 from flower_data.streaming import make_loader
-from flower_data.streaming.augment import AugmentParams, augment, sample_augment, sample_augment_batch
+from flower_data.streaming.augment import AugmentParams, augment, draw_arrays, params_of, sample_augment
 from tests.helpers.soup_factory import Soup, Spec, make_soup
 
 
@@ -95,11 +95,11 @@ def test_augmentation_on_for_training_off_for_eval(soup: Soup) -> None:
 
 
 def test_batch_draws_follow_the_crop_rule_row_by_row() -> None:
-    """sample_augment_batch against a per-row reference in plain Python on the same uniform numbers
+    """draw_arrays (and params_of over its rows) against a per-row reference in plain Python on the same uniform numbers
     (drawn in its documented order): area in [0.8, 1] x image, ratio in [0.9, 1.1], the first of ten
     tries that fits (Python's round), else the whole image; then offsets, colour factors, op order."""
     for n, h, w in ((64, 224, 224), (16, 2, 200), (32, 17, 15)):
-        got = sample_augment_batch(np.random.default_rng(7), n, h, w)
+        got = [params_of(b, c) for b, c in zip(*draw_arrays(np.random.default_rng(7), n, h, w), strict=True)]
         r = np.random.default_rng(7)
         scale, logr = r.uniform(0.8, 1.0, (n, 10)), r.uniform(math.log(0.9), math.log(1.1), (n, 10))
         boxes = []

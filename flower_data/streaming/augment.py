@@ -43,8 +43,9 @@ class AugmentParams:
 
 
 def sample_augment(rng: np.random.Generator, h: int, w: int) -> AugmentParams:
-    """One draw of crop and colour parameters (:func:`sample_augment_batch` of one)."""
-    return sample_augment_batch(rng, 1, h, w)[0]
+    """One draw of crop and colour parameters for one image (:func:`draw_arrays` of one row)."""
+    box, colour = draw_arrays(rng, 1, h, w)
+    return params_of(box[0], colour[0])
 
 
 #: Seed word of the augmentation draws (``batch_draws``).
@@ -64,12 +65,6 @@ def batch_draws(
 def row_params(draws: Mapping[str, tuple[np.ndarray, np.ndarray]], j: int) -> dict[str, AugmentParams]:
     """Row ``j`` of :func:`batch_draws`, per view, for the worker to apply."""
     return {v: params_of(box[j], colour[j]) for v, (box, colour) in draws.items()}
-
-
-def sample_augment_batch(rng: np.random.Generator, n: int, h: int, w: int) -> list[AugmentParams]:
-    """:func:`draw_arrays`, one :class:`AugmentParams` per row (what the worker's Pillow path applies)."""
-    box, colour = draw_arrays(rng, n, h, w)
-    return [params_of(b, c) for b, c in zip(box, colour, strict=True)]
 
 
 def params_of(box: np.ndarray, colour: np.ndarray) -> AugmentParams:
