@@ -27,6 +27,7 @@ import contextlib
 import io
 import os
 import shutil
+import stat as stat_mod
 import tempfile
 import threading
 import urllib.parse
@@ -339,15 +340,20 @@ def read_text(location: str | os.PathLike[str], encoding: str = "utf-8") -> str:
 
 
 def list_files(location: str | os.PathLike[str], *, recursive: bool = False) -> list[str]:
-    """Names (``/``-separated, relative to ``location``) of the files under the folder ``location``,
-    sorted; an absent folder lists nothing. ``recursive`` descends into subfolders."""
+    return [name for name, _ in list_stats(location, recursive=recursive)]
+
+
+def list_stats(location: str | os.PathLike[str], *, recursive: bool = False) -> list[tuple[str, FileStat]]:
+    """Names (``/``-separated, relative to ``location``) and stats of the files under the folder
+    ``location``, by name; an absent folder lists nothing. ``recursive`` descends into subfolders."""
     s = os.fspath(location)
     if not is_remote(s):
-        root = local_path(s)
-        if not root.is_dir():
-            return []
-        it = root.rglob("*") if recursive else root.iterdir()
-        return sorted(p.relative_to(root).as_posix() for p in it if p.is_file())
+        root, out = local_path(s), []
+        for p in (root.rglob("*") if recursive else root.iterdir()) if root.is_dir() else ():
+            with contextlib.suppress(FileNotFoundError):  # a dangling link is no file, as is_file says
+                if stat_mod.S_ISREG((st := p.stat()).st_mode):
+                    out.append((p.relative_to(root).as_posix(), FileStat(st.st_size, st.st_mtime_ns)))
+        return sorted(out)
     from pyarrow import fs as pafs
 
     fs, path = resolve(s)
@@ -357,7 +363,11 @@ def list_files(location: str | os.PathLike[str], *, recursive: bool = False) -> 
     except OSError as e:
         raise _fail("cannot list", s, e) from e
     prefix = path.rstrip("/") + "/"
-    return sorted(i.path[len(prefix) :] for i in infos if i.type == pafs.FileType.File and i.path.startswith(prefix))
+    return sorted(
+        (i.path[len(prefix) :], FileStat(int(i.size or 0), i.mtime_ns if i.mtime is not None else None))
+        for i in infos
+        if i.type == pafs.FileType.File and i.path.startswith(prefix)
+    )
 
 
 def list_dirs(location: str | os.PathLike[str]) -> list[str]:
@@ -494,15 +504,6 @@ def delete(location: str | os.PathLike[str]) -> None:
 
 
 # -- checks before work ---------------------------------------------------------------------------
-
-
-def check_readable(location: str | os.PathLike[str]) -> None:
-    """Raise :class:`StorageError` unless ``location`` (a file or folder) exists and can be read:
-    for a remote one this asks the store (credentials, bucket, key), so bad settings fail before
-    any work, with the store's reason."""
-    s = os.fspath(location)
-    if not exists(s):
-        raise StorageError(f"{display(s)} does not exist")
 
 
 def check_writable(location: str | os.PathLike[str]) -> None:

@@ -246,3 +246,31 @@ def test_proprio_of_another_width_fails_naming_where(tmp_path: Path, episodes: t
     with pytest.raises(BuildError, match=message):
         build(tmp_path, "soup")
     assert not (tmp_path / "soup" / "soup.json").exists()
+
+
+def test_a_source_changed_in_place_is_read_again_on_a_rerun(tmp_path: Path) -> None:
+    """The fingerprints cover the source files (names, sizes, mtimes): a rerun after the data was
+    edited in place builds from the new data instead of reusing the old shards and statistics."""
+    import zarr
+
+    from flower_data import synth
+    from tests.helpers.build_helpers import kitchen_manifest
+
+    root = tmp_path / "data"
+    synth.write("real_kitchen_lang", root, 3, 0)
+    (tmp_path / "kitchen.yaml").write_text(kitchen_manifest(root, H=5, size=32))
+
+    def kitchen(out: str) -> object:
+        opts = BuildOptions(output=str(tmp_path / out), shard_size=16, max_episodes_per_task=2, seed=3)
+        return run_build(load_manifest(tmp_path / "kitchen.yaml"), opts, LocalExecutor(), log=lambda s: None)
+
+    kitchen("soup")
+    before = tree_digest(tmp_path / "soup")
+    res = kitchen("soup")  # unchanged: everything is reused
+    assert all(r.reused_shards > 0 for r in res.datasets)  # type: ignore[attr-defined]
+    action = zarr.open_group(str(root / "real_kitchen_lang.zarr"), mode="r+")["data/action"]
+    action[:4] = np.asarray(action[:4]) + 0.25  # the first episode's first steps, same shapes and chunks
+    res = kitchen("soup")
+    assert all(r.reused_shards == 0 for r in res.datasets)  # type: ignore[attr-defined]
+    kitchen("fresh")
+    assert tree_digest(tmp_path / "soup") == tree_digest(tmp_path / "fresh") != before

@@ -45,6 +45,7 @@ from flower_data.build.plan import (
     BuildTask,
     held_out_episodes,
     plan_tasks,
+    source_stamps,
 )
 from flower_data.build.report import DatasetReport, write_report
 from flower_data.build.stats_pass import stats_task
@@ -138,7 +139,7 @@ def run_build(
     phases: dict[str, float] = {}
     tasks = plan_tasks(manifest, options.max_episodes_per_task)
     held = held_out_episodes(manifest, tasks)  # validation episodes, fixed before any task runs
-    ctx = BuildContext(manifest=manifest, options=options, held_out=held)
+    ctx = BuildContext(manifest=manifest, options=options, held_out=held, sources=source_stamps(manifest))
     by_ds: dict[str, list[BuildTask]] = {n: [] for n in names}
     for t in tasks:
         by_ds[t.dataset].append(t)

@@ -2,12 +2,15 @@
 
     plan_tasks      manifest ──► BuildTask per ReadSlice (one source file / episode range each)
     held_out_episodes   the plan ──► per dataset, the episodes held out for validation (``held_out``)
+    source_stamps   manifest ──► per dataset, a digest of its source files' names, sizes and mtimes
 
 Everything a task writes is a pure function of its inputs (skips included: each is decided by the
 input data alone): the shard bytes, the shard names (the driver assigns each task its range of shard
 indices before the write pass) and the records, which carry no timestamps. Timings live only in
 report.md. A task's inputs are fingerprinted (``digest``), with ``BUILD_FORMAT`` among them, so a
-rerun reuses exactly the results whose inputs did not change.
+rerun reuses exactly the results whose inputs did not change. The source files are among those
+inputs by their listing (``source_stamps``): a file rewritten, added or removed in place makes a
+rerun read that dataset again.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from flower_data import fs
 from flower_data.action_spaces import ActionSpace
 from flower_data.episode import ReadSlice
 from flower_data.manifest import DatasetEntry, Manifest
@@ -94,6 +98,8 @@ class BuildContext:
     """The user's options."""
     held_out: Mapping[str, frozenset[int]] = field(default_factory=dict)
     """Dataset -> indices of the episodes that go to validation (``held_out_episodes``); none without."""
+    sources: Mapping[str, str] = field(default_factory=dict)
+    """Dataset -> the stamp of its source files (``source_stamps``), in every fingerprint of its tasks."""
 
     def entry(self, dataset: str) -> DatasetEntry:
         return self.manifest.dataset(dataset)
@@ -142,4 +148,16 @@ def held_out_episodes(manifest: Manifest, tasks: Sequence[BuildTask]) -> dict[st
         if not chosen and len(episodes) >= 2:
             chosen = frozenset({min(episodes, key=lambda i: hashlib.sha256(f"{d.name}:{i}".encode()).digest())})
         out[d.name] = chosen
+    return out
+
+
+def source_stamps(manifest: Manifest) -> dict[str, str]:
+    """Per dataset, the digest of its source's files: each one's name, size and mtime (None where the
+    store gives none), from one listing. The bytes are not hashed: that would read every dataset in
+    full on each rerun, where a changed file (rewritten, added or removed) changes its size or mtime."""
+    out: dict[str, str] = {}
+    for d in manifest.datasets:
+        one = fs.stat(d.source.path)  # a source that is one file (an HDF5 file, a zip store)
+        files = [("", one)] if one is not None else fs.list_stats(d.source.path, recursive=True)
+        out[d.name] = digest([[name, st.size, st.mtime_ns] for name, st in files])
     return out

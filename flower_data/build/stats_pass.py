@@ -52,6 +52,8 @@ def stats_fingerprint(ctx: BuildContext, task: BuildTask) -> str:
     }
     if fraction > 0:  # only then: a soup without validation keeps the fingerprints (and bytes) it had
         inputs["held_out"] = task_held_out(ctx, task)
+    if task.dataset in ctx.sources:
+        inputs["source"] = ctx.sources[task.dataset]
     return digest(inputs)
 
 
