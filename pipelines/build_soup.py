@@ -179,9 +179,14 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
         if executor is None:
             check_ray_args(args)
         # The output too: a foreign folder or one that cannot be created fails before Ray starts; on
-        # object storage a probe object is written and deleted first (credentials, bucket, rights).
+        # object storage a probe object is then written and deleted (credentials, bucket, rights):
+        # after the refusal of a foreign prefix, so that nothing is written into one.
+        try:
+            inspect_output(output, [d.name for d in manifest.datasets], allow_foreign=args.allow_foreign_files)
+        except fs.StorageError:
+            check_writable(output)  # a refused listing or HEAD carries no reason; a refused write does
+            raise
         check_writable(output)
-        inspect_output(output, [d.name for d in manifest.datasets], allow_foreign=args.allow_foreign_files)
         if not fs.is_remote(output):
             os.makedirs(output, exist_ok=True)
     except (ManifestError, ValueError) as e:

@@ -99,6 +99,15 @@ def objects(server: S3Server, location: str) -> dict[str, bytes]:
     return out
 
 
+def entries(server: S3Server, location: str) -> list[str]:
+    """Every name under ``location`` in the store's listing: objects and folders (markers, prefixes)."""
+    from pyarrow import fs as pafs
+
+    base = location.removeprefix("s3://").rstrip("/")
+    infos = server.filesystem().get_file_info(pafs.FileSelector(base, recursive=True, allow_not_found=True))
+    return sorted(i.path[len(base) + 1 :] for i in infos)
+
+
 def digest(server: S3Server, location: str, exclude: Iterable[str] = ("report.md",)) -> dict[str, str]:
     return {k: hashlib.sha256(v).hexdigest() for k, v in objects(server, location).items() if k not in exclude}
 
@@ -250,6 +259,7 @@ def test_foreign_objects_under_the_prefix_are_refused_and_survive(
         "into a new or empty folder, or pass --allow-foreign-files to build beside them (they are left untouched)"
     ]
     assert objects(s3_env, loc) == {"arm_a/backup.tar": b"the user's backup"}
+    assert entries(s3_env, loc) == ["arm_a", "arm_a/backup.tar"]  # no folder marker of a write probe either
     # Beside it with the flag: the build is the local one, the user's object untouched.
     rc, out, err = main(soup_src, loc, "--allow-foreign-files", capsys=capsys)
     assert rc == 0, err
