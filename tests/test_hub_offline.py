@@ -1,5 +1,7 @@
 """vlm_weights / tokenizer hub ids without network: a clear error at once that names the setting and
-the ways out, and no network attempt (socket connects are made to fail loudly and are counted)."""
+the ways out, and no network attempt (socket connects are made to fail loudly and are counted). The
+cache the offline tests read is filled by huggingface_hub itself, downloading from a stand-in hub on
+loopback (tests/helpers/hub_server.py)."""
 
 from __future__ import annotations
 
@@ -9,19 +11,20 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from huggingface_hub import constants
 
 from flower_train import pretrain
 from flower_train.model import FlowerPolicy
 from flower_train.model.config import model_preset
-from flower_train.model.hub import HubUnavailableError, resolve_pretrained
+from flower_train.model.hub import HubUnavailableError, hub_cache_dir, resolve_pretrained
+from tests.helpers.hub_server import FakeHub, fake_hub
 from tests.helpers.model_factories import SPACES
 
 HUB_ID = model_preset("flower").vlm_weights
 
 
-@pytest.fixture
-def no_network(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[Any]:
-    """An empty HF_HOME, and every socket connect / name lookup recorded and refused."""
+def _cut_network(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """Every socket connect / name lookup from now on recorded and refused (loopback too)."""
     attempts: list[Any] = []
 
     def refuse(*args: Any, **kwargs: Any) -> Any:
@@ -32,9 +35,33 @@ def no_network(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[Any]:
     monkeypatch.setattr(socket.socket, "connect_ex", refuse)
     monkeypatch.setattr(socket, "getaddrinfo", refuse)
     monkeypatch.setattr(socket, "create_connection", refuse)
+    return attempts
+
+
+def _empty_cache(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setenv("HF_HOME", str(tmp_path / "hf_home"))
     monkeypatch.delenv("HF_HUB_CACHE", raising=False)
-    return attempts
+
+
+@pytest.fixture
+def no_network(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[Any]:
+    """An empty HF_HOME, and every socket connect / name lookup recorded and refused."""
+    _empty_cache(monkeypatch, tmp_path)
+    return _cut_network(monkeypatch)
+
+
+def _online_at(hub: FakeHub, monkeypatch: pytest.MonkeyPatch) -> None:
+    """huggingface_hub online and pointed at ``hub``, as ``HF_ENDPOINT`` would point it when it is imported."""
+    monkeypatch.setattr(constants, "ENDPOINT", hub.url)
+    monkeypatch.setattr(constants, "HUGGINGFACE_CO_URL_TEMPLATE", hub.url + "/{repo_id}/resolve/{revision}/{filename}")
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
+
+
+def _offline(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    return _cut_network(monkeypatch)
 
 
 @pytest.fixture
@@ -103,43 +130,72 @@ def test_local_directory_stays_as_is(offline: list[Any], tmp_path: Path) -> None
     assert offline == []
 
 
-def test_offline_resolves_a_cached_snapshot(offline: list[Any], tmp_path: Path) -> None:
-    """A snapshot in huggingface_hub's cache layout (written by hand here: huggingface_hub has no
-    offline way to fill its cache) resolves to its directory with no network."""
-    repo = tmp_path / "hf_home" / "hub" / "models--some-org--some-model"
-    commit = "0123456789abcdef0123456789abcdef01234567"
-    snap = repo / "snapshots" / commit
-    snap.mkdir(parents=True)
-    (snap / "config.json").write_text("{}")
-    (repo / "refs").mkdir()
-    (repo / "refs" / "main").write_text(commit)
-    assert Path(resolve_pretrained("some-org/some-model", setting="model.vlm_weights")) == snap
-    assert offline == []
+def _files(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
 
 
-def _fill_cache(hf_home: Path, repo_id: str, fill: Any) -> Path:
-    """huggingface_hub's cache layout for one snapshot, written by hand (no offline API writes it)."""
-    repo = hf_home / "hub" / f"models--{repo_id.replace('/', '--')}"
-    commit = "89abcdef0123456789abcdef0123456789abcdef"
-    snap = repo / "snapshots" / commit
-    fill(snap)
-    (repo / "refs").mkdir(parents=True)
-    (repo / "refs" / "main").write_text(commit)
-    return snap
-
-
-def test_from_pretrained_hub_id_offline_from_cache(
-    offline: list[Any], tiny_policy: FlowerPolicy, tmp_path: Path
+def test_offline_resolves_a_snapshot_huggingface_hub_downloaded(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """huggingface_hub's own snapshot_download fills the cache from a loopback hub; offline, with every
+    connection refused, the hub id then resolves to that snapshot."""
+    from huggingface_hub import snapshot_download
+
+    repo = tmp_path / "repo"
+    (repo / "sub").mkdir(parents=True)
+    (repo / "config.json").write_text('{"model_type": "florence2"}')
+    (repo / "sub" / "weights.bin").write_bytes(bytes(range(256)) * 40)
+    _empty_cache(monkeypatch, tmp_path)
+    with fake_hub({"some-org/some-model": repo}) as hub:
+        _online_at(hub, monkeypatch)
+        snap = Path(snapshot_download("some-org/some-model", cache_dir=hub_cache_dir()))
+        assert hub.requests["resolve_get"] == 2
+    assert snap.is_relative_to(tmp_path / "hf_home" / "hub") and snap.name == hub.repos["some-org/some-model"].commit
+    attempts = _offline(monkeypatch)
+    assert Path(resolve_pretrained("some-org/some-model", setting="model.vlm_weights")) == snap
+    assert _files(snap) == _files(repo)
+    assert attempts == []
+
+
+def test_from_pretrained_downloads_a_hub_id_then_loads_it_offline(
+    tiny_policy: FlowerPolicy, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Online, from_pretrained("org/name") asks the hub once for the repo and has huggingface_hub
+    download it into its cache; offline, the same call loads that cache with no connection made."""
     import torch
 
-    snap = _fill_cache(tmp_path / "hf_home", "some-org/flower-tiny", tiny_policy.save_pretrained)
+    ckpt = tiny_policy.save_pretrained(tmp_path / "ckpt")
+    _empty_cache(monkeypatch, tmp_path)
+    with fake_hub({"some-org/flower-tiny": ckpt}) as hub:
+        _online_at(hub, monkeypatch)
+        online = FlowerPolicy.from_pretrained("some-org/flower-tiny")
+        assert hub.requests["resolve_get"] == len(_files(ckpt))  # every file downloaded once
+        again = dict(hub.requests)
+        FlowerPolicy.from_pretrained("some-org/flower-tiny")
+        assert hub.requests["resolve_get"] == again["resolve_get"]  # the second time, from the cache
+    attempts = _offline(monkeypatch)
     loaded = FlowerPolicy.from_pretrained("some-org/flower-tiny")
-    assert loaded.state_dict().keys() == tiny_policy.state_dict().keys()
-    assert all(torch.equal(v, tiny_policy.state_dict()[k]) for k, v in loaded.state_dict().items())
-    local = FlowerPolicy.from_pretrained(snap)  # a directory is used as is
-    assert local.dataset_names == loaded.dataset_names
-    assert offline == []
+    assert attempts == []
+    want = tiny_policy.state_dict()
+    for policy in (online, loaded):
+        assert policy.state_dict().keys() == want.keys()
+        assert all(torch.equal(v, want[k]) for k, v in policy.state_dict().items())
+        assert policy.dataset_names == tiny_policy.dataset_names
+    snaps = list((tmp_path / "hf_home" / "hub" / "models--some-org--flower-tiny" / "snapshots").iterdir())
+    assert len(snaps) == 1 and _files(snaps[0]) == _files(ckpt)
+
+
+def test_an_unknown_repo_on_a_reachable_hub_fails_at_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    _empty_cache(monkeypatch, tmp_path)
+    with fake_hub({}) as hub:
+        _online_at(hub, monkeypatch)
+        with pytest.raises(HubUnavailableError) as e:
+            resolve_pretrained("some-org/not-there", setting="model.vlm_weights")
+        assert hub.requests["model_info"] == 1  # one question, no retries
+        with pytest.raises(HubUnavailableError, match=r"^FlowerPolicy\.from_pretrained\('some-org/not-there'\): "):
+            FlowerPolicy.from_pretrained("some-org/not-there")
+    assert "RepositoryNotFoundError" in str(e.value)
+    _assert_advice(str(e.value), "model.vlm_weights", "some-org/not-there")
 
 
 def test_from_pretrained_hub_id_offline_not_cached(offline: list[Any]) -> None:

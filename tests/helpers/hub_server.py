@@ -1,0 +1,168 @@
+"""A stand-in for the Hugging Face Hub's download API on loopback, so that tests fill huggingface_hub's
+cache through huggingface_hub itself (``HfApi.model_info``, ``snapshot_download``, ``hf_hub_download``)
+with no network. It serves model repos from local folders, one commit each, with the routes and
+headers huggingface_hub's download client reads:
+
+    GET       /api/models/<org>/<name>[/revision/<rev>]      id, sha (the commit), siblings
+    GET       /api/models/<org>/<name>/tree/<rev>[/<path>]   the files (and folders), one page
+    HEAD|GET  /<org>/<name>/resolve/<rev>/<path>             the file; X-Repo-Commit, ETag, Content-Length
+
+Files are plain git blobs (ETag = the blob's git sha1, no LFS, no Xet). An unknown repo, revision or
+file answers 404 with the hub's ``X-Error-Code``. ``requests`` counts the requests by route.
+Uploads are not served (the push tests record huggingface_hub's calls instead).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import http.server
+import json
+import threading
+import urllib.parse
+from collections import Counter
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+def git_blob_sha1(data: bytes) -> str:
+    return hashlib.sha1(b"blob %d\x00" % len(data) + data).hexdigest()
+
+
+@dataclass
+class Repo:
+    files: dict[str, bytes]
+    commit: str = ""
+
+    def __post_init__(self) -> None:
+        listing = "".join(f"{p}\x00{git_blob_sha1(b)}\n" for p, b in sorted(self.files.items()))
+        self.commit = hashlib.sha1(listing.encode()).hexdigest()
+
+
+@dataclass
+class FakeHub:
+    url: str
+    repos: dict[str, Repo]
+    requests: Counter[str] = field(default_factory=Counter)
+
+
+def _tree(repo: Repo, path: str, recursive: bool) -> list[dict[str, object]]:
+    """The tree listing under ``path``: its files and folders (all levels with ``recursive``)."""
+    prefix = f"{path}/" if path else ""
+    out: dict[str, dict[str, object]] = {}
+    for name, data in sorted(repo.files.items()):
+        if not name.startswith(prefix):
+            continue
+        steps = name[len(prefix) :].split("/")
+        for i in range(len(steps) - 1 if recursive else min(1, len(steps) - 1)):
+            folder = prefix + "/".join(steps[: i + 1])
+            out[folder] = {
+                "type": "directory",
+                "oid": hashlib.sha1(folder.encode()).hexdigest(),
+                "size": 0,
+                "path": folder,
+            }
+        if recursive or len(steps) == 1:
+            out[name] = {"type": "file", "oid": git_blob_sha1(data), "size": len(data), "path": name}
+    return list(out.values())
+
+
+@contextlib.contextmanager
+def fake_hub(repos: Mapping[str, Path]) -> Iterator[FakeHub]:
+    """Serve ``repos`` (repo id -> folder, read once) on 127.0.0.1 at a free port until the block ends."""
+    loaded = {
+        rid: Repo({p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()})
+        for rid, d in repos.items()
+    }
+    hub = FakeHub(url="", repos=loaded)
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+        def _send(self, status: int, body: bytes, headers: Mapping[str, str], *, head: bool = False) -> None:
+            self.send_response(status)
+            for k, v in headers.items():
+                self.send_header(k, v)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            if not head:
+                self.wfile.write(body)
+
+        def _missing(self, code: str, what: str, head: bool) -> None:
+            body = json.dumps({"error": what}).encode()
+            self._send(
+                404,
+                body,
+                {"X-Error-Code": code, "X-Error-Message": what, "Content-Type": "application/json"},
+                head=head,
+            )
+
+        def _json(self, obj: object) -> None:
+            self._send(200, json.dumps(obj).encode(), {"Content-Type": "application/json"})
+
+        def _repo(self, org: str, name: str, rev: str, head: bool) -> Repo | None:
+            repo = hub.repos.get(f"{org}/{name}")
+            if repo is None:
+                self._missing("RepoNotFound", f"Repository {org}/{name} not found", head)
+            elif rev not in ("main", repo.commit):
+                self._missing("RevisionNotFound", f"Invalid rev id: {rev}", head)
+                return None
+            return repo
+
+        def _route(self, head: bool) -> None:
+            url = urllib.parse.urlsplit(self.path)
+            parts = [urllib.parse.unquote(p) for p in url.path.strip("/").split("/")]
+            query = urllib.parse.parse_qs(url.query)
+            if parts[:2] == ["api", "models"] and len(parts) >= 4:
+                org, name, rest = parts[2], parts[3], parts[4:]
+                if not rest or rest[0] == "revision":
+                    hub.requests["model_info"] += 1
+                    repo = self._repo(org, name, rest[1] if len(rest) > 1 else "main", head)
+                    if repo is not None:
+                        siblings = [{"rfilename": p} for p in sorted(repo.files)]
+                        self._json({"id": f"{org}/{name}", "sha": repo.commit, "private": False, "siblings": siblings})
+                    return
+                if rest[0] == "tree" and len(rest) >= 2:
+                    hub.requests["tree"] += 1
+                    repo = self._repo(org, name, rest[1], head)
+                    if repo is not None:
+                        recursive = query.get("recursive", ["False"])[0].lower() == "true"
+                        self._json(_tree(repo, "/".join(rest[2:]), recursive))
+                    return
+            if len(parts) >= 5 and parts[2] == "resolve":
+                hub.requests["resolve_head" if head else "resolve_get"] += 1
+                repo = self._repo(parts[0], parts[1], parts[3], head)
+                if repo is None:
+                    return
+                path = "/".join(parts[4:])
+                if path not in repo.files:
+                    self._missing("EntryNotFound", f"{path} does not exist on {parts[3]}", head)
+                    return
+                data = repo.files[path]
+                headers = {"X-Repo-Commit": repo.commit, "ETag": f'"{git_blob_sha1(data)}"'}
+                self._send(200, data, {**headers, "Content-Type": "application/octet-stream"}, head=head)
+                return
+            hub.requests["other"] += 1
+            self._missing("NotFound", f"no route {url.path}", head)
+
+        def do_GET(self) -> None:
+            self._route(head=False)
+
+        def do_HEAD(self) -> None:
+            self._route(head=True)
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    srv.daemon_threads = True
+    hub.url = f"http://127.0.0.1:{srv.server_address[1]}"
+    thread = threading.Thread(target=srv.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield hub
+    finally:
+        srv.shutdown()
+        srv.server_close()
+        thread.join(10)
