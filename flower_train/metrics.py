@@ -62,7 +62,7 @@ def make_trackers(names: Iterable[str], run_dir: str | Path, *, project: str) ->
         pkgs = " ".join(TRACKER_MODULES[n] for n in missing)
         raise ConfigError(
             f"run.log_with names {', '.join(missing)} but {pkgs} is not installed here: pip install {pkgs} "
-            f"(wandb and mlflow also come with pip install 'flower-pretrain[trackers]'), or drop it with "
+            f"(wandb, mlflow and trackio also come with pip install 'flower-pretrain[trackers]'), or drop it with "
             f"--set run.log_with=<the others, or none>"
         )
     from accelerate.tracking import MLflowTracker, TensorBoardTracker, TrackioTracker, WandBTracker

@@ -1,12 +1,14 @@
 """run.log_with: the metrics of metrics.jsonl also reach accelerate's trackers (tensorboard, and wandb
-offline and mlflow on a file store when they are installed), read back through each tracker's own
-reader; an unknown tracker or a missing package is a config error before any work."""
+offline, mlflow on a file store and trackio's local store when they are installed), read back
+through each tracker's own reader; an unknown tracker or a missing package is a config error before any work."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -16,7 +18,7 @@ from flower_train.metrics import make_trackers
 from flower_train.train_config import ConfigError, apply_overrides, train_preset
 from tests.helpers import pretrain_helpers as ph
 
-HAVE = {name: importlib.util.find_spec(name) is not None for name in ("wandb", "mlflow")}
+HAVE = {name: importlib.util.find_spec(name) is not None for name in ("wandb", "mlflow", "trackio")}
 
 
 def test_unknown_tracker_is_a_config_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -90,6 +92,17 @@ def _wandb_history(run_dir: Path) -> dict[int, float]:
     return out
 
 
+def _trackio_history(project: str, run: str) -> dict[int, float]:
+    """loss by step from trackio's local store, read with trackio's own reader (in a child process:
+    trackio fixes its folder, TRACKIO_DIR, when it is imported)."""
+    code = (
+        "import json, sys; from trackio.sqlite_storage import SQLiteStorage as S; "
+        "print(json.dumps(S.get_logs(sys.argv[1], sys.argv[2]), default=str))"
+    )
+    out = subprocess.run([sys.executable, "-c", code, project, run], capture_output=True, text=True, check=True)
+    return {int(r["step"]): float(r["loss"]) for r in json.loads(out.stdout.strip().splitlines()[-1]) if "loss" in r}
+
+
 @pytest.mark.slow
 def test_run_logs_to_every_tracker(pretrain_soup: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     names = ["tensorboard"] + [n for n, ok in HAVE.items() if ok]
@@ -98,6 +111,7 @@ def test_run_logs_to_every_tracker(pretrain_soup: Path, tmp_path: Path, monkeypa
     monkeypatch.setenv("WANDB_SILENT", "true")
     monkeypatch.setenv("MLFLOW_TRACKING_URI", store.as_uri())
     monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # mlflow 3 wants a database unless told
+    monkeypatch.setenv("TRACKIO_DIR", str(tmp_path / "trackio"))  # trackio's local store (SQLite)
     run_dir = tmp_path / "run"
     sets = [
         "run.tensorboard=true",
@@ -127,3 +141,5 @@ def test_run_logs_to_every_tracker(pretrain_soup: Path, tmp_path: Path, monkeypa
         assert run.data.params["run/batch_size"] == "4"  # the config, as accelerate's trackers store it
     if HAVE["wandb"]:
         assert _wandb_history(run_dir) == pytest.approx(want, rel=1e-6)
+    if HAVE["trackio"]:
+        assert _trackio_history("flower-t", "run") == pytest.approx(want, rel=1e-6)
