@@ -24,7 +24,9 @@ Metadata: ``episode_index``, ``tasks``, ``length``, ``data_file``. ``episode_id`
 
 The statistics pass reads with ``images=False``: no video is opened and no image column read.
 Options: ``tolerance_s`` (float, 1e-4: how close a frame's time must be, LeRobot's default),
-``verify_images`` (bool, true: decode ``image`` features when reading, like the RLDS reader).
+``verify_images`` (bool, true: decode ``image`` features when reading, like the RLDS reader),
+``video_decoder`` (``auto``, the default: torchcodec where it loads, else PyAV, as LeRobot
+chooses; or ``pyav`` / ``torchcodec``; both give the same pixels, see ``lerobot_video``).
 
 Bad input, per episode (``Skip`` with ``errors="skip"``, naming dataset, episode and field):
 
@@ -78,7 +80,7 @@ from flower_data.sources.lerobot_meta import (
 
 #: LeRobot's default ``tolerance_s``.
 DEFAULT_TOLERANCE_S = 1e-4
-_OPTIONS = {"tolerance_s": float, "verify_images": bool}
+_OPTIONS = {"tolerance_s": float, "verify_images": bool, "video_decoder": str}
 
 
 class _Bad(Exception):
@@ -183,6 +185,22 @@ def read_rows(location: str, columns: list[str], lo: int, hi: int) -> _Rows:
         return _Rows(table, lo, one(lo - 1), one(hi), n)
 
 
+def check_decoder(dataset: str, decoder: str) -> str:
+    """The ``video_decoder`` option, checked: one of ``DECODERS``; ``torchcodec`` only where it loads."""
+    from flower_data.sources.lerobot_video import DECODERS, torchcodec_problem
+
+    if decoder not in DECODERS:
+        raise ValueError(f"dataset {dataset!r}: lerobot source option 'video_decoder' must be one of {DECODERS}")
+    problem = torchcodec_problem() if decoder == "torchcodec" else None
+    if problem:
+        raise ValueError(
+            f"dataset {dataset!r}: lerobot source option video_decoder 'torchcodec', but torchcodec does not load "
+            f"here ({problem}); pip install torchcodec (its CPU build needs FFmpeg's shared libraries), or set "
+            "video_decoder: auto or pyav"
+        )
+    return decoder
+
+
 class LeRobotSource:
     """The episodes of one split of a LeRobot v3.0 dataset."""
 
@@ -196,6 +214,7 @@ class LeRobotSource:
         if not 0 < self.tolerance_s < 1:
             raise ValueError(f"dataset {dataset!r}: lerobot source option 'tolerance_s' must be in (0, 1) s")
         self.verify_images = bool(options.get("verify_images", True))
+        self.video_decoder = check_decoder(dataset, options.get("video_decoder", "auto"))
         location = fs.join(self.path, INFO_PATH)
         try:
             text = fs.read_text(location)
@@ -417,7 +436,7 @@ class LeRobotSource:
         )
 
     def _frames(self, key: str, ep: EpisodeRow, ts: np.ndarray, decoders: dict[str, Any], fail: Any) -> np.ndarray:
-        from flower_data.sources.lerobot_video import VideoFile, VideoProblem
+        from flower_data.sources.lerobot_video import VideoProblem, open_video
 
         ref = ep.videos[key]
         name = self.info.video_file(key, ref.chunk, ref.file)
@@ -434,7 +453,7 @@ class LeRobotSource:
         decoder = decoders.get(location)
         if decoder is None:
             try:
-                decoder = VideoFile(location, tol)
+                decoder = open_video(location, tol, self.video_decoder)
             except VideoProblem as p:
                 decoder = p
             decoders[location] = decoder

@@ -20,10 +20,19 @@ until the next keyframe decodes, and a frame decoded in between is not trusted.
 
 PyAV's wheels bundle FFmpeg with dav1d (AV1, LeRobot's default codec) and the native H.264 and HEVC
 decoders. Decoding is single-threaded: a build runs one task per core.
+
+    open_video(location, tolerance_s, decoder)   "pyav", "torchcodec" or "auto" (LeRobot's rule:
+                                                 torchcodec where it loads, else PyAV)
+
+``TorchcodecVideo`` decodes a call's frames in one batched torchcodec call, the same pixels as
+PyAV's; whatever it cannot do cleanly (an exception: a damaged packet, a time past the end; or a
+frame not within ``tolerance_s``) it hands to a PyAV ``VideoFile`` of the same file, so the skip
+reasons, steps and messages above are PyAV's in every case.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from typing import Any
@@ -195,3 +204,82 @@ class VideoFile:
                     f"it are at {last_seen:.4f} s and {ts:.4f} s){why}",
                 )
         return np.stack(out)
+
+
+#: What the ``video_decoder`` source option may be.
+DECODERS = ("auto", "pyav", "torchcodec")
+
+
+@functools.cache
+def torchcodec_problem() -> str | None:
+    """Why torchcodec cannot decode here (not installed, or its FFmpeg libraries do not load), or None."""
+    try:
+        from torchcodec.decoders import VideoDecoder  # noqa: F401
+    except Exception as e:  # ImportError, or a RuntimeError naming the libraries it could not load
+        return f"{type(e).__name__}: {str(e).strip().splitlines()[0][:200] if str(e).strip() else ''}"
+    return None
+
+
+def resolve_decoder(decoder: str) -> str:
+    """The library ``decoder`` means here: ``auto`` is torchcodec where it loads, else PyAV."""
+    if decoder == "auto":
+        return "pyav" if torchcodec_problem() else "torchcodec"
+    return decoder
+
+
+def open_video(location: str, tolerance_s: float, decoder: str = "pyav") -> VideoFile | TorchcodecVideo:
+    """One mp4 with ``frames_at`` and ``close``, decoded by ``decoder`` (``DECODERS``)."""
+    if resolve_decoder(decoder) == "torchcodec":
+        return TorchcodecVideo(location, tolerance_s)
+    return VideoFile(location, tolerance_s)
+
+
+class TorchcodecVideo:
+    """One mp4 decoded with torchcodec; what it cannot do cleanly goes to PyAV (module docstring)."""
+
+    def __init__(self, location: str, tolerance_s: float) -> None:
+        from torchcodec.decoders import VideoDecoder
+
+        self.location, self.tolerance_s = location, tolerance_s
+        self._pyav: VideoFile | None = None
+        self._dec: Any = None
+        self._raw: Any = None
+        try:
+            self._raw = open_file(location)
+            self._dec = VideoDecoder(self._raw, dimension_order="NHWC", num_ffmpeg_threads=1, device="cpu")
+        except fs.StorageError:
+            self.close()
+            raise
+        except Exception:  # missing, unreadable, no video stream: PyAV's open says which
+            self.close()
+            self._pyav = VideoFile(location, tolerance_s)
+
+    def _fallback(self) -> VideoFile:
+        if self._pyav is None:
+            self._pyav = VideoFile(self.location, self.tolerance_s)
+        return self._pyav
+
+    def frames_at(self, timestamps: np.ndarray) -> np.ndarray:
+        """uint8 ``[T, H, W, 3]``, as ``VideoFile.frames_at``."""
+        if len(timestamps) == 0:
+            return np.zeros((0, 0, 0, 3), np.uint8)
+        if self._dec is not None:
+            want = np.asarray(timestamps, dtype=np.float64)
+            try:
+                # The frame shown at t + tol/2: the one at t even when t lies a rounding below its pts.
+                batch = self._dec.get_frames_played_at(seconds=(want + self.tolerance_s / 2).tolist())
+                if np.all(np.abs(batch.pts_seconds.numpy() - want) < self.tolerance_s):
+                    return np.asarray(batch.data.numpy())
+            except fs.StorageError:
+                raise
+            except Exception:  # a damaged packet, a time past the end: PyAV names the step
+                pass
+        return self._fallback().frames_at(timestamps)
+
+    def close(self) -> None:
+        self._dec = None
+        if self._raw is not None:
+            self._raw.close()
+            self._raw = None
+        if self._pyav is not None:
+            self._pyav.close()
