@@ -1,7 +1,8 @@
 """Soup build throughput on a LeRobot v3.0 twin against its per-frame floor, side by side.
 
-    (d) decode only: PyAV decodes every frame of the mapped cameras' mp4 files to RGB, in a bare loop
-        (the microseconds per frame that RESULTS.md quotes)
+    (d) decode only: the decoder the build uses (``--decoder``: auto is torchcodec where it loads,
+        else PyAV) decodes every frame of the mapped cameras' mp4 files to RGB, in a bare loop (the
+        microseconds per frame that RESULTS.md quotes)
     (b) the per-frame floor: (d) plus the build's own resize and JPEG encode of each frame
         (``images.resize_encode`` to 224x224, quality 95), one process
     (c) the build of a one-dataset soup of the twin (both passes, shards, soup.json, statistics,
@@ -39,7 +40,7 @@ action_spaces:
 datasets:
   - name: so100_pickplace
     weight: 1
-    source: {{format: lerobot, path: "{path}"}}
+    source: {{format: lerobot, path: "{path}", options: {{video_decoder: {decoder}}}}}
     robot_type: SO-100
     action_space: joint_pos_6
     control_hz: 30
@@ -70,25 +71,36 @@ def videos(twin: Path) -> list[Path]:
     return sorted((twin / "videos").rglob("*.mp4"))
 
 
-def decode_loop(files: list[Path], encode: bool) -> tuple[int, float, float]:
-    """(frames, wall seconds, CPU seconds) of decoding every frame of ``files`` (and resizing +
-    JPEG-encoding it)."""
-    import av
-
+def decode_loop(files: list[Path], encode: bool, decoder: str) -> tuple[int, float, float]:
+    """(frames, wall seconds, CPU seconds) of decoding every frame of ``files`` with ``decoder``
+    ("pyav" or "torchcodec", one thread, as the reader decodes) and resizing + JPEG-encoding it."""
     from flower_data.images import resize_encode
 
     n = 0
     t0, c0 = time.perf_counter(), time.process_time()
     for path in files:
-        with av.open(str(path)) as c:
-            stream = c.streams.video[0]
-            stream.codec_context.thread_count = 1  # as the reader decodes
-            for frame in c.decode(stream):
-                rgb = frame.to_ndarray(format="rgb24")
-                if encode:
-                    resize_encode(rgb, (224, 224), 95)
-                n += 1
+        for rgb in _frames(path, decoder):
+            if encode:
+                resize_encode(rgb, (224, 224), 95)
+            n += 1
     return n, time.perf_counter() - t0, time.process_time() - c0
+
+
+def _frames(path: Path, decoder: str) -> Any:
+    if decoder == "torchcodec":
+        from torchcodec.decoders import VideoDecoder
+
+        dec = VideoDecoder(str(path), dimension_order="NHWC", num_ffmpeg_threads=1, device="cpu")
+        for a in range(0, len(dec), 64):
+            yield from dec.get_frames_in_range(a, min(len(dec), a + 64)).data.numpy()
+        return
+    import av
+
+    with av.open(str(path)) as c:
+        stream = c.streams.video[0]
+        stream.codec_context.thread_count = 1
+        for frame in c.decode(stream):
+            yield frame.to_ndarray(format="rgb24")
 
 
 def our_build(manifest: Path, out: Path) -> dict[str, Any]:
@@ -114,7 +126,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=3, help="rounds of (b) and (c) (default 3; ratio: median)")
     p.add_argument("--json", default="benchmarks/out/lerobot_build.json", help="where to write the results")
     p.add_argument("--workdir", default=None, help="scratch folder (default: a temporary one, removed)")
+    p.add_argument(
+        "--decoder",
+        choices=("auto", "pyav", "torchcodec"),
+        default="auto",
+        help="the source's video_decoder, and the floor's decoder (default auto: torchcodec where it loads)",
+    )
     args = p.parse_args(argv)
+    from flower_data.sources.lerobot_video import resolve_decoder
+
+    decoder = resolve_decoder(args.decoder)
     h, w = (int(v) for v in args.size.lower().split("x"))
     work = Path(args.workdir or tempfile.mkdtemp(prefix="lerobot_bench_"))
     try:
@@ -122,15 +143,15 @@ def main(argv: list[str] | None = None) -> int:
         twin = write_twin(work / "twin", args.episodes, (h, w), args.images, args.codec)
         written = time.perf_counter() - t0
         man = work / "bench.yaml"
-        man.write_text(MANIFEST.format(path=twin))
+        man.write_text(MANIFEST.format(path=twin, decoder=decoder))
         files = videos(twin)
         mb = sum(f.stat().st_size for f in files) / 1e6
-        n, t_d, cpu_d = decode_loop(files, encode=False)
+        n, t_d, cpu_d = decode_loop(files, encode=False, decoder=decoder)
         print(f"twin: {n} frames ({h}x{w}, {args.images}, {args.codec}, {mb:.1f} MB of mp4) in {written:.1f} s")
-        print(f"(d) decode only: {1e6 * t_d / n:.0f} us/frame ({1e6 * cpu_d / n:.0f} us CPU)", flush=True)
+        print(f"(d) decode only ({decoder}): {1e6 * t_d / n:.0f} us/frame ({1e6 * cpu_d / n:.0f} us CPU)", flush=True)
         rounds: list[dict[str, Any]] = []
         for r in range(args.rounds):
-            _, t_b, cpu_b = decode_loop(files, encode=True)
+            _, t_b, cpu_b = decode_loop(files, encode=True, decoder=decoder)
             c = our_build(man, work / "soup")
             rounds.append({"b": t_b, "b_cpu": cpu_b, "c": c})
             print(
@@ -149,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             "size": [h, w],
             "images": args.images,
             "codec": args.codec,
+            "decoder": decoder,
             "episodes": args.episodes,
             "mp4_mb": mb,
             "decode_us_per_frame": 1e6 * t_d / n,
