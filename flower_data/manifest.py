@@ -444,6 +444,7 @@ def check_sources(manifest: Manifest, *, allow_unresolved: bool = False) -> list
         try:
             source = open_source(d.name, d.source.format, d.source.path, d.source.split, d.source.options)
             keys = source.step_keys()
+            source.num_episodes()  # the tables a plan needs (episode indexes, file lists) read before any work
         except ManifestError:
             raise
         except Exception as e:  # a reader's own error, given the manifest's context

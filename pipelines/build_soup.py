@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None, *, executor: Executor | None = None) -> 
         if isinstance(cause, OSError):
             print(os_error_line(cause, options.output), file=sys.stderr)
             return 2
-        if isinstance(cause, BuildError | RayResourceError):
+        if isinstance(cause, BuildError | RayResourceError | ValueError):  # ValueError: a reader's, on the data
             print(f"build_soup: error: {cause}", file=sys.stderr)
             return 2
         raise
