@@ -180,12 +180,14 @@ def check_version(dataset: str, root: str, version: Any) -> str:
         return version
     if major in (1, 2):
         v = version.lstrip("vV")
+        older = "from a LeRobot release from before v3.0 support: later releases no longer ship"
         if v.startswith("2.1"):
             hint = CONVERT_V21
         elif v.startswith("2"):
-            hint = f"{CONVERT_V20}, then {CONVERT_V21}"
-        else:  # v1.x: to v2.0 first, with the converter of a LeRobot release that has it
-            hint = f"lerobot.datasets.v2.convert_dataset_v1_to_v2, then {CONVERT_V20}, then {CONVERT_V21}"
+            hint = f"{CONVERT_V20} ({older} it), then {CONVERT_V21}"
+        else:  # v1.x: to v2.0, then v2.1, with the converters of older LeRobot releases
+            v1 = "lerobot.datasets.v2.convert_dataset_v1_to_v2"
+            hint = f"{v1}, then {CONVERT_V20} (both {older} them), then {CONVERT_V21}"
         raise ValueError(
             f"{where}: LeRobot dataset codebase_version {version!r} is not supported; this reader reads v3.0 "
             f"(many episodes per parquet and mp4 file, meta/episodes/ tables). Convert it with LeRobot's own "
