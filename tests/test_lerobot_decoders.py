@@ -9,7 +9,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import av
 import numpy as np
 import pytest
 
@@ -18,6 +17,7 @@ from flower_data.episode import RawEpisode, Skip
 from flower_data.sources import lerobot_video, open_source
 from flower_data.sources.lerobot_video import TorchcodecVideo, resolve_decoder, torchcodec_problem
 from flower_data.synth.lerobot import CAMERAS
+from tests.helpers.video_damage import damage_frame
 
 FRONT, WRIST = CAMERAS
 NAME = synth.LEROBOT
@@ -68,17 +68,8 @@ def test_torchcodec_and_pyav_give_the_same_frames(tmp_path: Path, codec: str, ha
 def _damage(root: Path, truth: list[synth.TwinEpisode], how: str) -> None:
     if how == "missing":
         (root / f"videos/{FRONT}/chunk-000/file-001.mp4").unlink()
-        return
-    path = root / f"videos/{WRIST}/chunk-000/file-000.mp4"
-    target = truth[0].length + 7  # step 7 of episode 1
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        tb = float(s.time_base or 0)
-        packets = [(round(float(p.pts or 0) * tb * 30), int(p.pos or 0), p.size) for p in c.demux(s) if p.size]
-    _, pos, size = next(p for p in packets if p[0] == target)
-    data = bytearray(path.read_bytes())
-    data[pos + 4 : pos + size] = bytes((np.arange(size - 4) * 37 % 251).astype(np.uint8))
-    path.write_bytes(bytes(data))
+    else:
+        damage_frame(root / f"videos/{WRIST}/chunk-000/file-000.mp4", truth[0].length + 7)  # step 7 of episode 1
 
 
 @needs_torchcodec

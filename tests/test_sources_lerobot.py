@@ -28,6 +28,7 @@ from flower_data.sources import open_source
 from flower_data.synth.lerobot import CAMERAS
 from tests.helpers.build_helpers import ref_chunks, ref_normalize
 from tests.helpers.s3 import SECRET_KEY, S3Server
+from tests.helpers.video_damage import damage_frame
 
 EPISODES, SEED = 6, 3
 NAME = synth.LEROBOT
@@ -276,16 +277,7 @@ def test_video_shorter_than_its_episode(tmp_path: Path, truth: list[synth.TwinEp
 
 
 def test_a_frame_that_does_not_decode(copy: Path, truth: list[synth.TwinEpisode]) -> None:
-    path = copy / f"videos/{WRIST}/chunk-000/file-000.mp4"
-    target = truth[0].length + 7  # step 7 of episode 1
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        tb = float(s.time_base or 0)
-        packets = [(round(float(p.pts or 0) * tb * 30), int(p.pos or 0), p.size) for p in c.demux(s) if p.size]
-    _, pos, size = next(p for p in packets if p[0] == target)
-    data = bytearray(path.read_bytes())
-    data[pos + 4 : pos + size] = bytes((np.arange(size - 4) * 37 % 251).astype(np.uint8))
-    path.write_bytes(bytes(data))
+    damage_frame(copy / f"videos/{WRIST}/chunk-000/file-000.mp4", truth[0].length + 7)  # step 7 of episode 1
     got = _read(copy, errors="skip")
     assert _skips(got) == {1: ("undecodable_image", WRIST)}
     skip = got[1]
@@ -351,7 +343,8 @@ def test_nan_in_an_action(tmp_path: Path, truth: list[synth.TwinEpisode]) -> Non
 
 
 def test_a_feature_the_manifest_names_is_caught_by_manifest_check(copy: Path, tmp_path: Path) -> None:
-    shutil.rmtree(copy / "meta/episodes")  # manifest check reads info.json only: no episode is touched
+    shutil.rmtree(copy / "data")  # manifest check reads the metadata (meta/) only: no episode is touched
+    shutil.rmtree(copy / "videos")
     good = tmp_path / "good.yaml"
     good.write_text(MANIFEST.format(name="so100", path=copy, primary=FRONT))
     assert check_sources(load_manifest(good, env={})) == []
@@ -364,7 +357,11 @@ def test_a_feature_the_manifest_names_is_caught_by_manifest_check(copy: Path, tm
 
 
 @pytest.mark.parametrize(
-    ("version", "tool"), [("v2.1", "convert_dataset_v21_to_v30"), ("v2.0", "convert_dataset_v20_to_v21")]
+    ("version", "tool"),
+    [
+        ("v2.1", "convert_dataset_v21_to_v30"),
+        ("v2.0", r"convert_dataset_v20_to_v21 --repo-id=<repo_id> \(from a LeRobot release from before v3\.0"),
+    ],
 )
 def test_an_older_codebase_version_names_the_conversion_tool(
     copy: Path, tmp_path: Path, version: str, tool: str
@@ -422,10 +419,16 @@ def test_built_soup_equals_numpy_on_the_twin(twin: Path, tmp_path: Path) -> None
     (d,) = soup.datasets
     space = soup.action_space("joint_pos_6")
     assert (space.dim, space.gripper, d.episodes, dict(d.skipped)) == (6, (5,), EPISODES, {})
-    acts = np.concatenate([r["action"] for r in raw.values()])
-    np.testing.assert_allclose(d.statistics.action.mean, acts.mean(0), rtol=1e-9)
     st, pr = d.statistics.action, d.statistics.proprio
-    assert pr is not None and list(st.mask) == [True] * 5 + [False]
+    assert pr is not None
+    for got, key in ((st, "action"), (pr, "observation.state")):  # moments exact, quantiles within 0.1% of the range
+        x = np.concatenate([r[key] for r in raw.values()])
+        np.testing.assert_allclose(got.mean, x.mean(0), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(got.std, x.std(0), rtol=1e-9, atol=1e-12)
+        span = x.max(0) - x.min(0)
+        for q, have in ((0.01, got.q01), (0.99, got.q99)):
+            assert np.all(np.abs(np.asarray(have) - np.quantile(x, q, axis=0)) <= 1e-3 * span + 1e-12), (key, q)
+    assert list(st.mask) == [True] * 5 + [False]
     repeat = np.ones(6, bool)  # absolute space: past the end every dim repeats
     truth = synth.generate(NAME, EPISODES, SEED)
     n = 0
@@ -455,3 +458,24 @@ def test_built_soup_equals_numpy_on_the_twin(twin: Path, tmp_path: Path) -> None
                 assert img.shape == (48, 64, 3) and np.abs(img - ref).mean() < 6
             n += 1
     assert n == d.samples == sum(len(r["action"]) for r in raw.values())
+
+
+def test_a_damaged_episode_is_counted_in_the_soup_and_the_report(
+    copy: Path, truth: list[synth.TwinEpisode], tmp_path: Path
+) -> None:
+    damage_frame(copy / f"videos/{WRIST}/chunk-000/file-000.mp4", truth[0].length + 7)  # step 7 of episode 1
+    m = tmp_path / "m.yaml"
+    m.write_text(MANIFEST.format(name="so100", path=copy, primary=FRONT))
+    opts = BuildOptions(output=str(tmp_path / "soup"), shard_size=16, max_episodes_per_task=2, seed=1)
+    run_build(load_manifest(m, env={}), opts, LocalExecutor(), log=lambda s: None)
+    (d,) = load_soup(tmp_path / "soup").datasets
+    assert dict(d.skipped) == {"undecodable_image": 1} and d.episodes == EPISODES - 1
+    kept = {int(s.meta["episode"]) for info in d.shards for s in read_shard(tmp_path / "soup" / info.name)}
+    assert kept == set(range(EPISODES)) - {1}
+    assert d.samples == sum(truth[i].length for i in kept)
+    report = (tmp_path / "soup" / "report.md").read_text()
+    assert "undecodable_image: 1" in report
+    assert (
+        f"dataset 'so100', episode 1 (data/chunk-000/file-000.parquet), field '{WRIST}': undecodable_image: step"
+        in report
+    )
