@@ -1,4 +1,4 @@
-"""Frames of a LeRobot mp4 at given timestamps, decoded with PyAV (the ``lerobot`` reader's video side).
+"""Frames of a LeRobot mp4 at given timestamps, decoded with PyAV or torchcodec (the ``lerobot`` reader's video side).
 
     VideoFile(location, tolerance_s)      one mp4 (local or through flower_data.fs), opened once
       .frames_at(timestamps) ──► uint8 [T, H, W, 3]    or VideoProblem(reason, step, detail)
