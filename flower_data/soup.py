@@ -4,6 +4,7 @@ Layout (format ``flower-soup``, version 1; JSON, keys sorted, two-space indent, 
 same build gives the same bytes)::
 
     format, version, name, manifest_sha256, chunk_length, image_size [h, w], padding_rule,
+    jpeg_quality,                                                     # absent in soups built before it
     action_spaces: [{name, dim, gripper, kind, dim_names}, ...]      # ordered: index = model head
     datasets: [{name, weight, robot_type, action_space, control_hz, episodes, samples,
                 shards: [{name, samples, bytes, sha256}, ...],
@@ -159,6 +160,8 @@ class SoupIndex:
     """Ordered: a sample's ``action_space`` index points into this list."""
     datasets: tuple[SoupDataset, ...]
     """Ordered: a sample's ``dataset`` index points into this list."""
+    jpeg_quality: int | None = None
+    """The JPEG quality the images were stored at (None: a soup built before it was recorded)."""
     location: str = field(default="", compare=False)
     """Folder path or URL the index was loaded from ("" when built in memory); not serialised."""
 
@@ -233,6 +236,8 @@ class SoupIndex:
             raise bad(f"image_size must be [h, w] with positive ints, got {list(self.image_size)}")
         if not self.padding_rule:
             raise bad("padding_rule is empty")
+        if self.jpeg_quality is not None and not (isinstance(self.jpeg_quality, int) and 1 <= self.jpeg_quality <= 100):
+            raise bad(f"jpeg_quality must be an int in [1, 100], got {self.jpeg_quality!r}")
         space_names = [s.name for s in self.action_spaces]
         if len(set(space_names)) != len(space_names):
             raise bad(f"action_spaces has duplicate names: {space_names}")
@@ -283,7 +288,8 @@ class SoupIndex:
                 raise bad(f"{dw}: proprio_dim {d.proprio_dim} != {expect_p} from statistics.proprio")
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        quality = {} if self.jpeg_quality is None else {"jpeg_quality": self.jpeg_quality}
+        return quality | {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
             "name": self.name,
@@ -308,7 +314,7 @@ class SoupIndex:
             raise SoupFormatError(
                 f"{source}: version is {d.get('version')!r}; this code reads version {FORMAT_VERSION} only"
             )
-        _check_fields(d, _TOP_FIELDS, source)
+        _check_fields(d, _TOP_FIELDS, source, optional=("jpeg_quality",))
         for i, ds in enumerate(d["datasets"]):
             where = f"{source}: datasets[{i}] ({ds.get('name', '?')!r})"
             _check_fields(ds, _DATASET_FIELDS, where, optional=_OPTIONAL_DATASET_FIELDS)
@@ -321,6 +327,7 @@ class SoupIndex:
                 padding_rule=d["padding_rule"],
                 action_spaces=tuple(ActionSpace.from_dict(s) for s in d["action_spaces"]),
                 datasets=tuple(SoupDataset.from_dict(x) for x in d["datasets"]),
+                jpeg_quality=d.get("jpeg_quality"),
                 location=location,
             )
         except SoupFormatError as e:

@@ -210,6 +210,7 @@ def _build_model(cfg: Any, soup: Any) -> Any:
             for d in soup.datasets
         },
         image_size=soup.image_size,
+        jpeg_quality=soup.jpeg_quality,
     )
 
 

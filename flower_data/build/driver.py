@@ -276,6 +276,7 @@ def run_build(
         padding_rule=PADDING_RULE,
         action_spaces=tuple(spaces),
         datasets=tuple(soup_datasets),
+        jpeg_quality=options.jpeg_quality,
     )
     soup_path = str(write_soup(fs.join(out, "soup.json"), index))
     elapsed = time.perf_counter() - t_start

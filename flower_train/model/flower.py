@@ -122,6 +122,7 @@ class FlowerPolicy(nn.Module):
         vlm: FlorenceVLM | None = None,
         datasets: Mapping[str, Mapping[str, Any]] | None = None,
         image_size: Sequence[int] | None = None,
+        jpeg_quality: int | None = None,
     ) -> None:
         super().__init__()
         self.config = config
@@ -135,6 +136,8 @@ class FlowerPolicy(nn.Module):
         """The soup record `predict_action` reads: {dataset: {robot_type, action_space, control_hz}}."""
         self.image_size = coerce_image_size(image_size)
         """The soup's (h, w), or None when the model was built without it."""
+        self.jpeg_quality = jpeg_quality
+        """The soup's JPEG quality: `predict_action` stores a camera frame as the build did (None: it does not)."""
         if tokenizer is None:
             name = config.tokenizer or config.vlm_weights
             setting = "model.tokenizer" if config.tokenizer else "model.vlm_weights"
@@ -393,6 +396,7 @@ class FlowerPolicy(nn.Module):
             "statistics": self.statistics,
             "datasets": self.datasets,
             "image_size": list(self.image_size) if self.image_size is not None else None,
+            "jpeg_quality": self.jpeg_quality,
         }
         (out / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=False))
         self.tokenizer.save_pretrained(str(out / TOKENIZER_DIR))
@@ -450,6 +454,7 @@ class FlowerPolicy(nn.Module):
             vlm=vlm,
             datasets=meta.get("datasets"),  # absent from checkpoints written before the soup record
             image_size=meta.get("image_size"),
+            jpeg_quality=meta.get("jpeg_quality"),  # absent from checkpoints written before it
         )
         policy.load_state_dict(load_file(str(src / WEIGHTS_FILE)), strict=True)
         return policy.to(device=device, dtype=dtype) if (device or dtype) else policy

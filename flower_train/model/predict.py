@@ -10,12 +10,14 @@ Each request is turned into the batch row the loader would have made from the sa
 - images: ``{view: frame}`` (a bare frame when the model has one view). A frame is a uint8 array
   ``[H, W, 3]`` at any size, a PIL image, or encoded bytes (a shard's ``.jpg``). It is resized to
   the soup's ``image_size`` exactly as the build does (`flower_data.images.decode_resize`, Lanczos).
-  The build then stores the frame as JPEG and the loader decodes it; that round trip is *not*
-  reproduced unless ``jpeg_quality`` is given (the build's quality, `flower_data.images.DEFAULT_QUALITY`
-  unless the manifest set another; the soup index does not record it). Passing the stored frames
-  (the shard's JPEG bytes or their decode) therefore gives exactly the loader's pixels. A view the
-  model reads but the request lacks is zeros, as the loader fills a dataset's missing view; a view
-  the model does not read is an error.
+  The build then stores the frame as JPEG at the soup's quality and the loader decodes it; that
+  round trip is made too, at the quality the model carries from its soup (``FlowerPolicy.jpeg_quality``,
+  or ``jpeg_quality=`` given here), so a camera frame becomes exactly the pixels the model trained
+  on. A frame that already is a stored one (JPEG bytes at the soup's image size, as a shard holds
+  them) is decoded as it is, without a second round trip, unless ``jpeg_quality`` is given. A model
+  without a quality (built before soups recorded it) makes no round trip. A view the model reads but
+  the request lacks is zeros, as the loader fills a dataset's missing view; a view the model does
+  not read is an error.
 - prompt: `flower_data.streaming.batch.prompt(robot_type, action_space, instruction)`.
 - dataset: picks robot type, action space, control rate and the statistics from the soup record
   the model carries (`FlowerPolicy.datasets`, saved by `save_pretrained`); ``robot_type`` and
@@ -43,6 +45,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from flower_data.build.frames import jpeg_size
 from flower_data.images import decode, decode_resize, encode_jpeg
 from flower_data.normalize import normalize
 from flower_data.streaming.batch import prompt
@@ -110,7 +113,9 @@ def coerce_image_size(size: Sequence[int] | None) -> tuple[int, int] | None:
     return hw[0], hw[1]
 
 
-def _frame(frame: Any, view: str, size: tuple[int, int] | None, jpeg_quality: int | None) -> np.ndarray:
+def _frame(
+    frame: Any, view: str, size: tuple[int, int] | None, jpeg_quality: int | None, default_quality: int | None
+) -> np.ndarray:
     """uint8 [h, w, 3] as the loader would decode it (module docstring)."""
     if isinstance(frame, Image.Image):
         frame = np.asarray(frame.convert("RGB"))
@@ -125,8 +130,10 @@ def _frame(frame: Any, view: str, size: tuple[int, int] | None, jpeg_quality: in
             f"got {type(frame).__name__}"
         )
     img = decode_resize(frame, size) if size is not None else decode(frame)
-    if jpeg_quality is not None:
-        img = decode(encode_jpeg(img, jpeg_quality))
+    stored = not isinstance(frame, np.ndarray) and jpeg_size(bytes(frame)) == img.shape[:2]
+    quality = jpeg_quality if jpeg_quality is not None or stored else default_quality
+    if quality is not None:
+        img = decode(encode_jpeg(img, quality))
     return img
 
 
@@ -141,7 +148,8 @@ def _images(policy: FlowerPolicy, images: Any, jpeg_quality: int | None) -> dict
         raise ValueError(f"unknown image views {unknown}; the model reads {views}")
     if not any(v in images for v in views):
         raise ValueError(f"no image given; the model reads {views}")
-    out = {v: _frame(images[v], v, policy.image_size, jpeg_quality) if v in images else None for v in views}
+    default = getattr(policy, "jpeg_quality", None)
+    out = {v: _frame(images[v], v, policy.image_size, jpeg_quality, default) if v in images else None for v in views}
     shapes = {f.shape for f in out.values() if f is not None}
     if len(shapes) > 1:
         raise ValueError(
