@@ -150,7 +150,8 @@ def test_offline_resolves_a_snapshot_huggingface_hub_downloaded(
         _online_at(hub, monkeypatch)
         snap = Path(snapshot_download("some-org/some-model", cache_dir=hub_cache_dir()))
         assert hub.requests["resolve_get"] == 2
-    assert snap.is_relative_to(tmp_path / "hf_home" / "hub") and snap.name == hub.repos["some-org/some-model"].commit
+    assert snap.is_relative_to(tmp_path / "hf_home" / "hub")
+    assert snap.name == hub.repos["some-org/some-model"]["main"].commit
     attempts = _offline(monkeypatch)
     assert Path(resolve_pretrained("some-org/some-model", setting="model.vlm_weights")) == snap
     assert _files(snap) == _files(repo)
@@ -209,3 +210,34 @@ def test_from_pretrained_hub_id_offline_not_cached(offline: list[Any]) -> None:
     with pytest.raises(HubUnavailableError, match=r"from_pretrained\('/no/such/ckpt'\): no such directory"):
         FlowerPolicy.from_pretrained("/no/such/ckpt")
     assert offline == []
+
+
+def test_from_pretrained_takes_a_revision(
+    tiny_policy: FlowerPolicy, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A branch pushed with push_to_hub(revision=) loads by its name, or by its commit; offline from the cache."""
+    import copy
+
+    import torch
+
+    other = copy.deepcopy(tiny_policy)
+    with torch.no_grad():
+        next(other.parameters()).add_(1.0)
+    main_dir, branch_dir = tiny_policy.save_pretrained(tmp_path / "a"), other.save_pretrained(tmp_path / "b")
+    _empty_cache(monkeypatch, tmp_path)
+    first = next(n for n, _ in other.named_parameters())
+    assert not torch.equal(other.state_dict()[first], tiny_policy.state_dict()[first])
+    with fake_hub({"some-org/flower-tiny": {"main": main_dir, "step-1000": branch_dir}}) as hub:
+        _online_at(hub, monkeypatch)
+        got = FlowerPolicy.from_pretrained("some-org/flower-tiny", revision="step-1000")
+        assert torch.equal(got.state_dict()[first], other.state_dict()[first])
+        commit = hub.repos["some-org/flower-tiny"]["main"].commit
+        assert torch.equal(
+            FlowerPolicy.from_pretrained("some-org/flower-tiny", revision=commit).state_dict()[first],
+            tiny_policy.state_dict()[first],
+        )
+        with pytest.raises(HubUnavailableError, match="RevisionNotFoundError"):
+            FlowerPolicy.from_pretrained("some-org/flower-tiny", revision="no-such-branch")
+    attempts = _offline(monkeypatch)
+    again = FlowerPolicy.from_pretrained("some-org/flower-tiny", revision="step-1000")
+    assert torch.equal(again.state_dict()[first], other.state_dict()[first]) and attempts == []

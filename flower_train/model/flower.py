@@ -427,15 +427,21 @@ class FlowerPolicy(nn.Module):
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | Path, *, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+        cls,
+        directory: str | Path,
+        *,
+        revision: str | None = None,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
     ) -> FlowerPolicy:
         """Rebuild from a `save_pretrained` directory, or a hub id holding one (org/name: huggingface_hub's
         snapshot, from its cache or downloaded; offline without it in the cache, `HubUnavailableError`
-        at once: flower_train/model/hub.py). A local directory is used as is. No Florence-2 download
+        at once: flower_train/model/hub.py), at ``revision`` (a branch, tag or commit; default main, as
+        ``push_to_hub(revision=)`` names it). A local directory is used as is. No Florence-2 download
         (its config travels along)."""
         src = Path(directory)
         if not src.is_dir():
-            src = Path(snapshot_dir(str(directory), setting="FlowerPolicy.from_pretrained"))
+            src = Path(snapshot_dir(str(directory), setting="FlowerPolicy.from_pretrained", revision=revision))
         meta = json.loads((src / CONFIG_FILE).read_text())
         if meta.get("format") != CHECKPOINT_FORMAT or meta.get("format_version") != CHECKPOINT_VERSION:
             raise ValueError(

@@ -94,8 +94,9 @@ def _advice(name: str, setting: str, why: str) -> str:
     )
 
 
-def resolve_pretrained(name: str, *, setting: str) -> str:
-    """A local directory for ``name`` (module docstring), or ``name`` itself when it is to be downloaded."""
+def resolve_pretrained(name: str, *, setting: str, revision: str | None = None) -> str:
+    """A local directory for ``name`` (module docstring), or ``name`` itself when it is to be downloaded;
+    ``revision`` (a branch, tag or commit of the hub repo; default its main branch) for a hub id."""
     path = Path(name).expanduser()
     if path.is_dir():
         return str(path)
@@ -107,7 +108,7 @@ def resolve_pretrained(name: str, *, setting: str) -> str:
     cache = hub_cache_dir()
     cached: str | None = None
     try:
-        cached = str(snapshot_download(name, cache_dir=cache, local_files_only=True))
+        cached = str(snapshot_download(name, revision=revision, cache_dir=cache, local_files_only=True))
     except HFValidationError as e:
         raise HubUnavailableError(f"{_label(name, setting)}: neither a directory nor a valid hub id: {e}") from e
     except Exception:  # LocalEntryNotFoundError and kin: not in the cache
@@ -121,7 +122,7 @@ def resolve_pretrained(name: str, *, setting: str) -> str:
     from huggingface_hub import HfApi
 
     try:
-        HfApi().model_info(name, timeout=10)
+        HfApi().model_info(name, revision=revision, timeout=10)
     except Exception as e:  # no network, unknown or gated repo: all the user's to fix, none worth a retry
         if cached is not None:
             return cached  # the hub is out of reach but the cache has it: use that, as offline mode would
@@ -130,16 +131,17 @@ def resolve_pretrained(name: str, *, setting: str) -> str:
     return name  # online: from_pretrained fetches what the cache lacks
 
 
-def snapshot_dir(name: str, *, setting: str) -> str:
-    """A local directory holding all of ``name``: the directory itself, or the hub snapshot (cached,
-    else downloaded with ``snapshot_download``; offline or out of reach: :class:`HubUnavailableError`)."""
-    resolved = resolve_pretrained(name, setting=setting)
+def snapshot_dir(name: str, *, setting: str, revision: str | None = None) -> str:
+    """A local directory holding all of ``name``: the directory itself, or the hub snapshot of
+    ``revision`` (cached, else downloaded with ``snapshot_download``; offline or out of reach:
+    :class:`HubUnavailableError`)."""
+    resolved = resolve_pretrained(name, setting=setting, revision=revision)
     if Path(resolved).is_dir():
         return resolved
     from huggingface_hub import snapshot_download
 
     try:
-        return str(snapshot_download(resolved, cache_dir=hub_cache_dir()))
+        return str(snapshot_download(resolved, revision=revision, cache_dir=hub_cache_dir()))
     except Exception as e:
         raise HubUnavailableError(_advice(name, setting, f"its download failed ({type(e).__name__}: {e})")) from e
 

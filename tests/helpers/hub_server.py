@@ -3,7 +3,7 @@ cache through huggingface_hub itself (``HfApi.model_info``, ``snapshot_download`
 with no network. It serves model repos from local folders, one commit each, with the routes and
 headers huggingface_hub's download client reads:
 
-    GET       /api/models/<org>/<name>[/revision/<rev>]      id, sha (the commit), siblings
+    GET       /api/models/<org>/<name>[/revision/<rev>]      id, sha (the branch's commit), siblings
     GET       /api/models/<org>/<name>/tree/<rev>[/<path>]   the files (and folders), one page
     HEAD|GET  /<org>/<name>/resolve/<rev>/<path>             the file; X-Repo-Commit, ETag, Content-Length
 
@@ -43,7 +43,8 @@ class Repo:
 @dataclass
 class FakeHub:
     url: str
-    repos: dict[str, Repo]
+    repos: dict[str, dict[str, Repo]]
+    """Repo id -> branch -> its one commit."""
     requests: Counter[str] = field(default_factory=Counter)
 
 
@@ -69,11 +70,16 @@ def _tree(repo: Repo, path: str, recursive: bool) -> list[dict[str, object]]:
 
 
 @contextlib.contextmanager
-def fake_hub(repos: Mapping[str, Path]) -> Iterator[FakeHub]:
-    """Serve ``repos`` (repo id -> folder, read once) on 127.0.0.1 at a free port until the block ends."""
+def fake_hub(repos: Mapping[str, Path | Mapping[str, Path]]) -> Iterator[FakeHub]:
+    """Serve ``repos`` (repo id -> folder of branch main, or branch -> folder; read once) on 127.0.0.1
+    at a free port until the block ends."""
+
+    def load(d: Path) -> Repo:
+        return Repo({p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()})
+
     loaded = {
-        rid: Repo({p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()})
-        for rid, d in repos.items()
+        rid: {b: load(d) for b, d in (v.items() if isinstance(v, Mapping) else {"main": v}.items())}
+        for rid, v in repos.items()
     }
     hub = FakeHub(url="", repos=loaded)
 
@@ -105,12 +111,13 @@ def fake_hub(repos: Mapping[str, Path]) -> Iterator[FakeHub]:
             self._send(200, json.dumps(obj).encode(), {"Content-Type": "application/json"})
 
         def _repo(self, org: str, name: str, rev: str, head: bool) -> Repo | None:
-            repo = hub.repos.get(f"{org}/{name}")
-            if repo is None:
+            branches = hub.repos.get(f"{org}/{name}")
+            if branches is None:
                 self._missing("RepoNotFound", f"Repository {org}/{name} not found", head)
-            elif rev not in ("main", repo.commit):
-                self._missing("RevisionNotFound", f"Invalid rev id: {rev}", head)
                 return None
+            repo = branches.get(rev) or next((r for r in branches.values() if r.commit == rev), None)
+            if repo is None:
+                self._missing("RevisionNotFound", f"Invalid rev id: {rev}", head)
             return repo
 
         def _route(self, head: bool) -> None:
