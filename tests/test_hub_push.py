@@ -1,101 +1,86 @@
-"""FlowerPolicy.push_to_hub / upload_checkpoint without network: huggingface_hub's HfApi.create_repo and
-HfApi.upload_folder are replaced by recorders (the upload copies the folder it is handed), so the
-test sees exactly what would be sent: the files save_pretrained writes, which from_pretrained loads
-back. What cannot be tested here: the hub's side (authentication, the commit itself, a later
-download of the pushed repo)."""
+"""FlowerPolicy.push_to_hub / upload_checkpoint / ``python -m flower_train.model.hub push`` through
+huggingface_hub's own client (create_repo, create_branch, upload_folder) to a stand-in hub on
+loopback (tests/helpers/hub_server.py: the routes and NDJSON commit that client speaks, every file
+sent inline), then downloaded back through huggingface_hub by from_pretrained. What cannot be
+tested here: the real hub's side (authentication, LFS/Xet storage of large files, rate limits)."""
 
 from __future__ import annotations
 
 import json
-import shutil
-import socket
 from pathlib import Path
-from typing import Any
 
 import pytest
 import torch
-from huggingface_hub import HfApi
+from huggingface_hub import constants
 
 from flower_train.model import FlowerPolicy
 from flower_train.model.hub import HubUnavailableError, main, upload_checkpoint
+from tests.helpers.hub_server import FakeHub, fake_hub
 
 
-def _files(root: Path) -> list[str]:
-    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+def _files(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file()}
 
 
 @pytest.fixture
-def recorded(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> list[tuple[str, dict[str, Any]]]:
-    """HfApi's two calls recorded (and every socket refused: nothing may reach the network)."""
-    calls: list[tuple[str, dict[str, Any]]] = []
-
-    def create_repo(self: HfApi, repo_id: str, **kw: Any) -> str:
-        calls.append(("create_repo", {"repo_id": repo_id, "token": self.token, **kw}))
-        return f"https://hub.invalid/{repo_id}"
-
-    def upload_folder(self: HfApi, **kw: Any) -> Any:
-        kept = tmp_path / "uploaded" / str(len(calls))
-        shutil.copytree(kw["folder_path"], kept)  # the caller's folder may be temporary
-        calls.append(("upload_folder", {**kw, "kept": kept}))
-        return type("CommitInfo", (), {"commit_url": f"https://hub.invalid/{kw['repo_id']}/commit/0"})()
-
-    def refuse(*args: Any, **kwargs: Any) -> Any:
-        raise OSError("network disabled by the test")
-
-    monkeypatch.setattr(HfApi, "create_repo", create_repo)
-    monkeypatch.setattr(HfApi, "upload_folder", upload_folder)
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "getaddrinfo", refuse)
+def hub(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> FakeHub:
+    """huggingface_hub online and pointed at an empty stand-in hub (as HF_ENDPOINT would), with an empty cache."""
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf_home"))
+    monkeypatch.delenv("HF_HUB_CACHE", raising=False)
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
-    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_OFFLINE", False)
-    return calls
+    monkeypatch.setattr(constants, "HF_HUB_OFFLINE", False)
+    with fake_hub({}) as server:
+        monkeypatch.setattr(constants, "ENDPOINT", server.url)
+        monkeypatch.setattr(
+            constants, "HUGGINGFACE_CO_URL_TEMPLATE", server.url + "/{repo_id}/resolve/{revision}/{filename}"
+        )
+        yield server
 
 
-def test_push_to_hub_uploads_what_save_pretrained_writes(
-    tiny_policy: FlowerPolicy, recorded: list[tuple[str, dict[str, Any]]], tmp_path: Path
-) -> None:
+def _same_weights(a: FlowerPolicy, b: FlowerPolicy) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(v, sb[k]) for k, v in sa.items())
+
+
+def test_push_to_hub_then_from_pretrained(tiny_policy: FlowerPolicy, hub: FakeHub, tmp_path: Path) -> None:
     info = tiny_policy.push_to_hub("some-org/flower-tiny", token="hf_test", private=True, commit_message="first")
-    assert info.commit_url == "https://hub.invalid/some-org/flower-tiny/commit/0"
-    (c_name, create), (u_name, upload) = recorded
-    assert c_name == "create_repo" and u_name == "upload_folder"
-    # exist_ok: a repo that exists is kept (and pushed to)
-    assert create == {
-        "repo_id": "some-org/flower-tiny",
-        "token": "hf_test",
-        "repo_type": "model",
-        "private": True,
-        "exist_ok": True,
-    }
-    assert upload["repo_id"] == "some-org/flower-tiny" and upload["repo_type"] == "model"
-    assert upload["commit_message"] == "first" and upload["delete_patterns"] == ["tokenizer/*"]
+    main_head = hub.repos["some-org/flower-tiny"]["main"]
+    assert info.commit_url == f"{hub.url}/some-org/flower-tiny/commit/{main_head.commit}"
+    assert hub.requests["create_repo"] == 1 and hub.requests["commit"] == 1
+    assert set(hub.tokens) == {"Bearer hf_test"}
     saved = tiny_policy.save_pretrained(tmp_path / "local")
-    assert _files(upload["kept"]) == _files(saved)
-    assert {"model.safetensors", "config.json"} <= set(_files(saved))
-    assert all(f.startswith("tokenizer/") for f in _files(saved) if f not in ("model.safetensors", "config.json"))
-    loaded = FlowerPolicy.from_pretrained(upload["kept"])
-    state = tiny_policy.state_dict()
-    assert all(torch.equal(v, state[k]) for k, v in loaded.state_dict().items())
+    assert main_head.files == _files(saved)  # exactly what save_pretrained writes, byte for byte
+    assert {"model.safetensors", "config.json"} <= set(main_head.files)
+    loaded = FlowerPolicy.from_pretrained("some-org/flower-tiny")  # downloaded through huggingface_hub
+    assert _same_weights(loaded, tiny_policy)
     assert loaded.statistics == tiny_policy.statistics and loaded.dataset_names == tiny_policy.dataset_names
+    # A second push to the existing repo: the repo is kept, a new commit made.
+    tiny_policy.push_to_hub("some-org/flower-tiny", token="hf_test")
+    assert hub.requests["create_repo"] == 2 and hub.requests["commit"] == 2
 
 
-def test_upload_checkpoint_of_a_run_export(
-    tiny_policy: FlowerPolicy, recorded: list[tuple[str, dict[str, Any]]], tmp_path: Path
-) -> None:
+def test_a_run_export_to_a_branch_with_the_command(tiny_policy: FlowerPolicy, hub: FakeHub, tmp_path: Path) -> None:
+    tiny_policy.push_to_hub("some-org/run")
+    before = dict(hub.repos["some-org/run"]["main"].files)
     final = tiny_policy.save_pretrained(tmp_path / "final")
     (final / "training.json").write_text(json.dumps({"step": 3, "ema": False}))
     (final / "notes.txt").write_text("not part of a checkpoint")
-    assert main(["push", str(final), "some-org/run", "--revision", "dev"]) == 0
-    upload = recorded[-1][1]
-    assert upload["revision"] == "dev" and upload["folder_path"] == str(final)
-    assert set(upload["allow_patterns"]) == {"model.safetensors", "config.json", "training.json", "tokenizer/*"}
-    assert "notes.txt" not in upload["allow_patterns"]
+    (final / "tokenizer" / "old_vocab.txt").write_text("a tokenizer file of an earlier push")
+    assert main(["push", str(final), "some-org/run", "--revision", "step-3"]) == 0
+    branch = hub.repos["some-org/run"]["step-3"].files
+    assert "training.json" in branch and "notes.txt" not in branch and "tokenizer/old_vocab.txt" in branch
+    assert hub.repos["some-org/run"]["main"].files == before  # the branch was made for it; main unchanged
+    # The next push of that branch lacks the old tokenizer file: it is deleted in the same commit.
+    (final / "tokenizer" / "old_vocab.txt").unlink()
+    upload_checkpoint(final, "some-org/run", revision="step-3")
+    branch = hub.repos["some-org/run"]["step-3"].files
+    assert "tokenizer/old_vocab.txt" not in branch
+    assert branch == {k: v for k, v in _files(final).items() if k != "notes.txt"}
+    assert _same_weights(FlowerPolicy.from_pretrained("some-org/run", revision="step-3"), tiny_policy)
 
 
 def test_push_refuses_offline_and_non_checkpoints(
-    tiny_policy: FlowerPolicy,
-    recorded: list[tuple[str, dict[str, Any]]],
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
+    tiny_policy: FlowerPolicy, hub: FakeHub, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     with pytest.raises(ValueError, match=r"not a FlowerPolicy checkpoint"):
         upload_checkpoint(tmp_path, "some-org/x")
@@ -108,4 +93,4 @@ def test_push_refuses_offline_and_non_checkpoints(
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(HubUnavailableError, match=r"push_to_hub\('some-org/x'\): huggingface_hub is offline"):
         tiny_policy.push_to_hub("some-org/x")
-    assert recorded == []
+    assert sum(hub.requests.values()) == 0  # nothing was sent

@@ -19,9 +19,10 @@ For a hub id, in order:
 The cache is the one huggingface_hub uses (``HF_HUB_CACHE``, else ``HF_HOME``/hub), read from the
 environment at call time.
 
-Publishing goes the other way through huggingface_hub's API (``HfApi.create_repo`` then
-``HfApi.upload_folder``), with our layout as it is (model.safetensors, config.json, tokenizer/ and,
-for a run's export, training.json):
+Publishing goes the other way through huggingface_hub's API (``HfApi.create_repo``, for a
+``revision`` that is a new branch ``HfApi.create_branch`` from main, then ``HfApi.upload_folder``),
+with our layout as it is (model.safetensors, config.json, tokenizer/ and, for a run's export,
+training.json):
 
     policy.push_to_hub("org/flower-run")                          # save_pretrained into a temp dir, upload
     upload_checkpoint("runs/flower/final", "org/flower-run")      # a saved checkpoint as it is
@@ -185,6 +186,8 @@ def upload_checkpoint(
 
     api = HfApi(token=token)
     api.create_repo(repo_id, repo_type="model", private=private, exist_ok=True)
+    if revision is not None and not revision.startswith("refs/pr/"):  # a new branch is made from main first
+        api.create_branch(repo_id, branch=revision, repo_type="model", exist_ok=True)
     return api.upload_folder(
         repo_id=repo_id,
         folder_path=str(src),

@@ -7,13 +7,21 @@ headers huggingface_hub's download client reads:
     GET       /api/models/<org>/<name>/tree/<rev>[/<path>]   the files (and folders), one page
     HEAD|GET  /<org>/<name>/resolve/<rev>/<path>             the file; X-Repo-Commit, ETag, Content-Length
 
+And the upload side that ``HfApi.create_repo``, ``create_branch`` and ``upload_folder`` use:
+
+    POST      /api/repos/create                              an empty repo (409 when it exists)
+    POST      /api/models/<org>/<name>/branch/<branch>       a branch at main's commit (409 when it exists)
+    POST      /api/models/<org>/<name>/preupload/<rev>       every file "regular" (sent inline, no LFS)
+    POST      /api/models/<org>/<name>/commit/<rev>          the NDJSON commit: files added, deleted
+
 Files are plain git blobs (ETag = the blob's git sha1, no LFS, no Xet). An unknown repo, revision or
-file answers 404 with the hub's ``X-Error-Code``. ``requests`` counts the requests by route.
-Uploads are not served (the push tests record huggingface_hub's calls instead).
+file answers 404 with the hub's ``X-Error-Code``. ``requests`` counts the requests by route;
+``tokens`` records the bearer tokens of the uploads.
 """
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import hashlib
 import http.server
@@ -46,6 +54,7 @@ class FakeHub:
     repos: dict[str, dict[str, Repo]]
     """Repo id -> branch -> its one commit."""
     requests: Counter[str] = field(default_factory=Counter)
+    tokens: list[str] = field(default_factory=list)
 
 
 def _tree(repo: Repo, path: str, recursive: bool) -> list[dict[str, object]]:
@@ -155,6 +164,66 @@ def fake_hub(repos: Mapping[str, Path | Mapping[str, Path]]) -> Iterator[FakeHub
                 return
             hub.requests["other"] += 1
             self._missing("NotFound", f"no route {url.path}", head)
+
+        def do_POST(self) -> None:
+            body = self.rfile.read(int(self.headers.get("Content-Length") or 0))
+            hub.tokens.append(self.headers.get("Authorization", ""))
+            parts = [urllib.parse.unquote(p) for p in urllib.parse.urlsplit(self.path).path.strip("/").split("/")]
+            if parts == ["api", "repos", "create"]:
+                hub.requests["create_repo"] += 1
+                req = json.loads(body)
+                rid = f"{req['organization']}/{req['name']}" if req.get("organization") else req["name"]
+                if rid in hub.repos:  # the hub's 409 carries the repo's url too (create_repo(exist_ok=True) reads it)
+                    body = json.dumps({"error": "You already created this model repo", "url": f"{hub.url}/{rid}"})
+                    self._send(409, body.encode(), {"X-Error-Code": "RepoExists", "Content-Type": "application/json"})
+                    return
+                hub.repos[rid] = {"main": Repo({})}
+                self._json({"url": f"{hub.url}/{rid}", "name": rid})
+                return
+            if parts[:2] != ["api", "models"] or len(parts) < 6:
+                self._missing("NotFound", f"no route {self.path}", False)
+                return
+            rid, what, rev = f"{parts[2]}/{parts[3]}", parts[4], "/".join(parts[5:])
+            hub.requests[what] += 1
+            if what == "branch":
+                if rid not in hub.repos:
+                    self._missing("RepoNotFound", f"Repository {rid} not found", False)
+                elif rev in hub.repos[rid]:
+                    self._send(409, b'{"error": "Reference already exists"}', {"X-Error-Code": "RefExists"})
+                else:
+                    hub.repos[rid][rev] = Repo(dict(hub.repos[rid]["main"].files))
+                    self._json({})
+                return
+            repo = self._repo(parts[2], parts[3], rev, False)
+            if repo is None:
+                return
+            if what == "preupload":
+                files = json.loads(body)["files"]
+                self._json(
+                    {"files": [{"path": f["path"], "uploadMode": "regular", "shouldIgnore": False} for f in files]}
+                )
+            elif what == "commit":
+                files = dict(repo.files)
+                for line in body.splitlines():
+                    op = json.loads(line)
+                    value = op["value"]
+                    if op["key"] == "file":
+                        files[value["path"]] = base64.b64decode(value["content"])
+                    elif op["key"] == "deletedFile":
+                        files.pop(value["path"], None)
+                    elif op["key"] == "deletedFolder":
+                        files = {k: v for k, v in files.items() if not k.startswith(value["path"].rstrip("/") + "/")}
+                new = Repo(files)
+                hub.repos[rid][rev if rev in hub.repos[rid] else "main"] = new
+                self._json(
+                    {
+                        "commitOid": new.commit,
+                        "commitUrl": f"{hub.url}/{rid}/commit/{new.commit}",
+                        "pullRequestUrl": None,
+                    }
+                )
+            else:
+                self._missing("NotFound", f"no route {self.path}", False)
 
         def do_GET(self) -> None:
             self._route(head=False)
