@@ -174,8 +174,8 @@ def fake_hub(repos: Mapping[str, Path | Mapping[str, Path]]) -> Iterator[FakeHub
                 req = json.loads(body)
                 rid = f"{req['organization']}/{req['name']}" if req.get("organization") else req["name"]
                 if rid in hub.repos:  # the hub's 409 carries the repo's url too (create_repo(exist_ok=True) reads it)
-                    body = json.dumps({"error": "You already created this model repo", "url": f"{hub.url}/{rid}"})
-                    self._send(409, body.encode(), {"X-Error-Code": "RepoExists", "Content-Type": "application/json"})
+                    exists = json.dumps({"error": "You already created this model repo", "url": f"{hub.url}/{rid}"})
+                    self._send(409, exists.encode(), {"X-Error-Code": "RepoExists", "Content-Type": "application/json"})
                     return
                 hub.repos[rid] = {"main": Repo({})}
                 self._json({"url": f"{hub.url}/{rid}", "name": rid})
