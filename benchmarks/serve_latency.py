@@ -36,9 +36,12 @@ sys.path.insert(0, str(REPO))  # the repo root: tests.helpers is not installed
 DATASET = "bench"
 
 
-def build_policy(preset: str, *, image_size: int, chunk_length: int | None = None, proprio_dim: int = 0) -> Any:
+def build_policy(
+    preset: str, *, image_size: int, chunk_length: int | None = None, proprio_dim: int = 0, jpeg_quality: int = 95
+) -> Any:
     """A random-weight policy of the preset (no download: random VLM, the built-in tokenizer) that knows
-    one dataset on the first built-in action space."""
+    one dataset on the first built-in action space and, like a model pretrained on a soup, the soup's
+    JPEG quality (so a raw frame makes the build's JPEG round trip)."""
     import torch
 
     from flower_train.model import FlowerPolicy, build_tiny_tokenizer
@@ -57,6 +60,7 @@ def build_policy(preset: str, *, image_size: int, chunk_length: int | None = Non
         tokenizer=build_tiny_tokenizer(),
         datasets=record,
         image_size=(image_size, image_size),
+        jpeg_quality=jpeg_quality,
     ).eval()
 
 
