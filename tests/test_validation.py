@@ -40,7 +40,7 @@ from tests.helpers.build_helpers import (
     ref_normalize,
     tree_digest,
 )
-from tests.helpers.pretrain_helpers import finish, pretrain_args, records, run, single, start
+from tests.helpers.pretrain_helpers import finish, multi, pretrain_args, records, run, single, start
 
 #: The fake soup's build (tests/helpers/build_helpers.fake_soup with test_build_pipeline's bad episodes)
 #: as it was before validation shards existed: the shards, statistics and soup.json (its manifest
@@ -419,3 +419,23 @@ def check_demo_predict(run_dir: Path, soup: SoupIndex) -> None:
     base = np.mean([((mean - s.actions)[s.actions_valid] ** 2).mean() for s in rows])
     assert out["table"]["arm_b"]["mean"] == pytest.approx(base, rel=1e-5)
     assert out["table"]["arm_b"]["samples"] == 3
+
+
+@pytest.mark.slow
+def test_evaluation_does_not_depend_on_the_process_count(val_soup: SoupIndex, tmp_path: Path) -> None:
+    """Two processes split the fixed validation stream and all-reduce their sums: the same numbers as
+    one process. The one training step has a learning rate of 0 (init_scale 0), so both evaluate the
+    same weights, the seeded initial ones."""
+    soup = Path(val_soup.location) / "soup.json"
+    sets = ["run.eval_every=1", "run.eval_samples=5", "optim.flow.schedule.init_scale=0"]
+    sets += ["optim.vlm.schedule.init_scale=0", "run.save_every=100"]
+    extra = [a for s in sets for a in ("--set", s)]
+    one = start(single(pretrain_args(soup, tmp_path / "one", steps=1, workers=0, extra=extra)), tmp_path / "one.log")
+    finish(one, tmp_path / "one.log")
+    run(multi(pretrain_args(soup, tmp_path / "two", steps=1, workers=0, extra=extra)), tmp_path / "two.log")
+    a, b = _val(tmp_path / "one")[1], _val(tmp_path / "two")[1]
+    assert a["samples_dataset"] == b["samples_dataset"] == {"arm_a": 5, "arm_b": 5}
+    for f in ("loss", "action_mse"):
+        assert b[f] == pytest.approx(a[f], rel=1e-5), f
+    for f in ("loss_dataset", "action_mse_dataset"):
+        assert b[f].keys() == a[f].keys() and all(b[f][k] == pytest.approx(v, rel=1e-5) for k, v in a[f].items()), f
