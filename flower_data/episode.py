@@ -123,11 +123,6 @@ class Episode:
         return int(self.actions.shape[0])
 
 
-def episode_label(episode_id: str) -> str:
-    """``episode <id>`` for messages, once: ids such as ``episode 3 (data/file-000.parquet)`` say it already."""
-    return episode_id if episode_id.startswith("episode ") else f"episode {episode_id}"
-
-
 @dataclass(frozen=True, kw_only=True)
 class Skip:
     """An episode left out, with why. ``reason`` is a short category counted in the report."""
@@ -147,7 +142,7 @@ class Skip:
 
     def message(self) -> str:
         f = f", field {self.field!r}" if self.field else ""
-        return f"dataset {self.dataset!r}, {episode_label(self.episode_id)}{f}: {self.reason}: {self.detail}"
+        return f"dataset {self.dataset!r}, episode {self.episode_id}{f}: {self.reason}: {self.detail}"
 
 
 class EpisodeError(ValueError):
@@ -160,7 +155,7 @@ class EpisodeError(ValueError):
         self.reason = reason
         self.detail = detail
         f = f", field {field!r}" if field else ""
-        super().__init__(f"dataset {dataset!r}, {episode_label(episode_id)}{f}: {reason}: {detail}")
+        super().__init__(f"dataset {dataset!r}, episode {episode_id}{f}: {reason}: {detail}")
 
     def to_skip(self, index: int) -> Skip:
         return Skip(

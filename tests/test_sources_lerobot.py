@@ -100,7 +100,7 @@ def _check_equal(got: list[RawEpisode | Skip], truth: list[synth.TwinEpisode], f
     files = ["data/chunk-000/file-000.parquet"] * 3 + ["data/chunk-000/file-001.parquet"] * 3
     for i, (ep, want) in enumerate(zip(got, truth, strict=True)):
         assert isinstance(ep, RawEpisode), ep
-        assert ep.index == i and ep.episode_id == f"episode {i} ({files[i]})"
+        assert ep.index == i and ep.episode_id == f"{files[i]} #{i}"
         assert set(ep.steps) == set(want.steps)
         for key, value in want.steps.items():
             if key in CAMERAS:
@@ -254,7 +254,7 @@ def _raise_names(path: Path, episode: int, field: str | None, reason: str) -> No
         _read(path)
     e = err.value
     assert (e.dataset, e.field, str(e.reason)) == ("so100", field, reason)
-    assert e.episode_id.startswith(f"episode {episode} (data/")
+    assert e.episode_id.startswith("data/") and e.episode_id.endswith(f" #{episode}")
 
 
 def test_missing_mp4(copy: Path) -> None:
@@ -476,6 +476,6 @@ def test_a_damaged_episode_is_counted_in_the_soup_and_the_report(
     report = (tmp_path / "soup" / "report.md").read_text()
     assert "undecodable_image: 1" in report
     assert (
-        f"dataset 'so100', episode 1 (data/chunk-000/file-000.parquet), field '{WRIST}': undecodable_image: step"
+        f"dataset 'so100', episode data/chunk-000/file-000.parquet #1, field '{WRIST}': undecodable_image: step"
         in report
     )

@@ -30,7 +30,7 @@ from flower_data.atomic import write_json_atomic
 from flower_data.build.output import read_json
 from flower_data.build.plan import BUILD_FORMAT, STATE_DIR, BuildContext, BuildError, BuildTask, digest
 from flower_data.build.reading import read_keys, task_source
-from flower_data.episode import Episode, EpisodeError, Skip, episode_label
+from flower_data.episode import Episode, EpisodeError, Skip
 from flower_data.standardize import standardize
 from flower_data.stats import RunningStats
 
@@ -133,7 +133,7 @@ def stats_task(ctx: BuildContext, task: BuildTask) -> dict[str, Any]:
                 width, first_proprio = int(ep.proprio.shape[1]), ep.episode_id
             elif ep.proprio.shape[1] != width:
                 raise BuildError(
-                    f"dataset {task.dataset!r}, {episode_label(ep.episode_id)}, field {entry.proprio!r}: proprio has "
+                    f"dataset {task.dataset!r}, episode {ep.episode_id}, field {entry.proprio!r}: proprio has "
                     f"{ep.proprio.shape[1]} dims, episode {first_proprio} of the same task {width}; "
                     "a dataset's proprio must have one width (map it with a transform)"
                 )

@@ -37,7 +37,7 @@ from flower_data.build.reading import read_keys, task_source
 from flower_data.build.stats_pass import stats_fingerprint, task_held_out
 from flower_data.build.tally import DatasetTally
 from flower_data.chunking import chunk_actions
-from flower_data.episode import Episode, EpisodeError, Skip, episode_label
+from flower_data.episode import Episode, EpisodeError, Skip
 from flower_data.normalize import normalize
 from flower_data.shards import ShardInfo, ShardSample, sha256_stream, shard_name, verify_shard, write_shards
 from flower_data.standardize import standardize
@@ -293,7 +293,7 @@ def write_task(ctx: BuildContext, plan: WritePlan) -> dict[str, Any]:
         if ep.length != lengths[raw.index]:
             # The statistics pass standardised the same record to another length: the data changed under us.
             raise RuntimeError(
-                f"{task.part.label()}: {episode_label(ep.episode_id)} has {ep.length} steps in the write pass, "
+                f"{task.part.label()}: episode {ep.episode_id} has {ep.length} steps in the write pass, "
                 f"{lengths[raw.index]} in the statistics pass"
             )
         first = np.clip(np.stack([s.actions[0] for s in new]), -1.0, 1.0)

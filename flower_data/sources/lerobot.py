@@ -20,7 +20,7 @@ Step fields: numeric features as ``[T, *shape]`` (shape from info.json, so a ``[
 ``[T, 1]``), ``video`` features as uint8 ``[T, H, W, 3]``, ``image`` features as their encoded bytes,
 ``string`` features and ``task`` (the frame's task string, from ``task_index``) as unicode arrays.
 Metadata: ``episode_index``, ``tasks``, ``length``, ``data_file``. ``episode_id`` is
-``episode <episode_index> (<data file>)``; ``index`` is the position in the split.
+``<data file> #<episode_index>``; ``index`` is the position in the split.
 
 The statistics pass reads with ``images=False``: no video is opened and no image column read.
 Options: ``tolerance_s`` (float, 1e-4: how close a frame's time must be, LeRobot's default),
@@ -312,7 +312,7 @@ class LeRobotSource:
             block = None
         for i in positions:
             ep = eps[i]
-            episode_id = f"episode {ep.episode_index} ({name})"
+            episode_id = f"{name} #{ep.episode_index}"
             try:
                 rows = block if block is not None else self._rows_of(location, columns, ep, base, episode_id)
                 yield self._episode(i, ep, episode_id, rows, base, specs, videos, decoders)
