@@ -16,24 +16,7 @@ import pytest
 from flower_data import synth
 from flower_data.manifest import ManifestError, check_sources, load_manifest
 from flower_data.sources import open_source
-
-MANIFEST = """\
-name: lr
-chunk_length: 5
-image_size: [48, 64]
-action_spaces:
-  joint_pos_6: {{dim: 6, gripper: [5], kind: absolute}}
-datasets:
-  - name: so100
-    weight: 1
-    source: {{format: lerobot, path: "{path}"}}
-    robot_type: SO-100
-    action_space: joint_pos_6
-    control_hz: 30
-    images: {{primary: observation.images.front}}
-    proprio: observation.state
-    language: task
-"""
+from tests.helpers.build_helpers import lerobot_manifest
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +75,7 @@ def test_unreadable_metadata_is_one_clear_error(twin: Path, tmp_path: Path, case
     damage(root)
     with pytest.raises(ValueError, match=rf"^dataset 'so100': .*{message}"):
         open_source("so100", "lerobot", str(root)).plan(64)  # the metadata is read by the time there is a plan
-    (tmp_path / "m.yaml").write_text(MANIFEST.format(path=root))
+    (tmp_path / "m.yaml").write_text(lerobot_manifest(root, wrist=False))
     with pytest.raises(ManifestError) as e:  # manifest check: before any work
         check_sources(load_manifest(tmp_path / "m.yaml", env={}))
     assert "so100" in str(e.value) and "Traceback" not in str(e.value)
@@ -111,7 +94,7 @@ def test_build_soup_says_it_in_one_line(
     root = tmp_path / "ds"
     shutil.copytree(twin, root)
     _halve(root / "meta/tasks.parquet")
-    (tmp_path / "m.yaml").write_text(MANIFEST.format(path=root))
+    (tmp_path / "m.yaml").write_text(lerobot_manifest(root, wrist=False))
     if not checked:
         monkeypatch.setattr(build_soup, "check_sources", lambda manifest: [])
     argv = ["--manifest", str(tmp_path / "m.yaml"), "--output", str(tmp_path / "soup")]

@@ -31,34 +31,18 @@ from flower_data.synth.lerobot import CAMERAS
 from flower_train.model import FlowerPolicy
 from flower_train.model.config import model_preset
 from flower_train.pretrain import _build_model
+from tests.helpers.build_helpers import lerobot_manifest
 from tests.helpers.model_factories import select
 
 FRONT, WRIST = CAMERAS
 SEED, STEPS = 4, 2
-MANIFEST = """\
-name: raw
-chunk_length: 4
-image_size: [48, 64]
-action_spaces:
-  joint_pos_6: {{dim: 6, gripper: [5], kind: absolute}}
-datasets:
-  - name: so100
-    weight: 1
-    source: {{format: lerobot, path: "{path}"}}
-    robot_type: SO-100
-    action_space: joint_pos_6
-    control_hz: 30
-    images: {{primary: {front}, wrist: {wrist}}}
-    proprio: observation.state
-    language: task
-"""
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp("predict_raw")
     twin = synth.write_lerobot(root, [ep.steps for ep in synth.generate(synth.LEROBOT, 3, 7)])
-    (root / "m.yaml").write_text(MANIFEST.format(path=twin, front=FRONT, wrist=WRIST))
+    (root / "m.yaml").write_text(lerobot_manifest(twin, chunk_length=4))
     opts = BuildOptions(output=str(root / "soup"), shard_size=64, seed=2)
     run_build(load_manifest(root / "m.yaml", env={}), opts, LocalExecutor(), log=lambda s: None)
     return twin, root / "soup"

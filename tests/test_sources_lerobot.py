@@ -26,7 +26,7 @@ from flower_data.shards import read_shard
 from flower_data.soup import load_soup
 from flower_data.sources import open_source
 from flower_data.synth.lerobot import CAMERAS
-from tests.helpers.build_helpers import ref_chunks, ref_normalize
+from tests.helpers.build_helpers import lerobot_manifest, ref_chunks, ref_normalize
 from tests.helpers.s3 import SECRET_KEY, S3Server
 from tests.helpers.video_damage import damage_frame
 
@@ -38,23 +38,6 @@ FRONT, WRIST = CAMERAS
 PSNR_H264_DB = 30.0
 #: AV1 (libsvtav1, crf 30, yuv420p): measured 32.6 dB at the worst frame, 36.6 dB on average.
 PSNR_AV1_DB = 30.0
-MANIFEST = """\
-name: lr
-chunk_length: 5
-image_size: [48, 64]
-action_spaces:
-  joint_pos_6: {{dim: 6, gripper: [5], kind: absolute}}
-datasets:
-  - name: {name}
-    weight: 1
-    source: {{format: lerobot, path: "{path}"}}
-    robot_type: SO-100
-    action_space: joint_pos_6
-    control_hz: 30
-    images: {{primary: {primary}, wrist: observation.images.wrist}}
-    proprio: observation.state
-    language: task
-"""
 
 
 @pytest.fixture(scope="module")
@@ -346,10 +329,10 @@ def test_a_feature_the_manifest_names_is_caught_by_manifest_check(copy: Path, tm
     shutil.rmtree(copy / "data")  # manifest check reads the metadata (meta/) only: no episode is touched
     shutil.rmtree(copy / "videos")
     good = tmp_path / "good.yaml"
-    good.write_text(MANIFEST.format(name="so100", path=copy, primary=FRONT))
+    good.write_text(lerobot_manifest(copy))
     assert check_sources(load_manifest(good, env={})) == []
     bad = tmp_path / "bad.yaml"
-    bad.write_text(MANIFEST.format(name="so100", path=copy, primary="observation.images.top"))
+    bad.write_text(lerobot_manifest(copy, primary="observation.images.top"))
     with pytest.raises(ManifestError) as err:
         check_sources(load_manifest(bad, env={}))
     msg = str(err.value)
@@ -372,7 +355,7 @@ def test_an_older_codebase_version_names_the_conversion_tool(
     with pytest.raises(ValueError, match=f"codebase_version '{version}' is not supported.*lerobot.datasets.*{tool}"):
         open_source("so100", "lerobot", str(copy))
     m = tmp_path / "m.yaml"
-    m.write_text(MANIFEST.format(name="so100", path=copy, primary=FRONT))
+    m.write_text(lerobot_manifest(copy))
     with pytest.raises(ManifestError, match=tool):
         check_sources(load_manifest(m, env={}))
 
@@ -412,7 +395,7 @@ def test_built_soup_equals_numpy_on_the_twin(twin: Path, tmp_path: Path) -> None
         )
     )
     m = tmp_path / "m.yaml"
-    m.write_text(MANIFEST.format(name="so100", path=twin, primary=FRONT))
+    m.write_text(lerobot_manifest(twin))
     opts = BuildOptions(output=str(tmp_path / "soup"), shard_size=16, max_episodes_per_task=2, seed=1)
     run_build(load_manifest(m, env={}), opts, LocalExecutor(), log=lambda s: None)
     soup = load_soup(tmp_path / "soup")
@@ -465,7 +448,7 @@ def test_a_damaged_episode_is_counted_in_the_soup_and_the_report(
 ) -> None:
     damage_frame(copy / f"videos/{WRIST}/chunk-000/file-000.mp4", truth[0].length + 7)  # step 7 of episode 1
     m = tmp_path / "m.yaml"
-    m.write_text(MANIFEST.format(name="so100", path=copy, primary=FRONT))
+    m.write_text(lerobot_manifest(copy))
     opts = BuildOptions(output=str(tmp_path / "soup"), shard_size=16, max_episodes_per_task=2, seed=1)
     run_build(load_manifest(m, env={}), opts, LocalExecutor(), log=lambda s: None)
     (d,) = load_soup(tmp_path / "soup").datasets

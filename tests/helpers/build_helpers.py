@@ -292,3 +292,33 @@ datasets:
     proprio: joint_state
     language: language_instruction
 """
+
+
+def lerobot_manifest(
+    path: str | Path,
+    *,
+    primary: str = "observation.images.front",
+    wrist: bool = True,
+    chunk_length: int = 5,
+    image_size: tuple[int, int] = (48, 64),
+) -> str:
+    """A one-dataset manifest (``so100``, ``joint_pos_6``) of the LeRobot twin at ``path``: ``primary``
+    (a feature name) and, with ``wrist``, the twin's wrist camera; the state as proprio, the task."""
+    views = f"primary: {primary}" + (", wrist: observation.images.wrist" if wrist else "")
+    return f"""\
+name: lr
+chunk_length: {chunk_length}
+image_size: [{image_size[0]}, {image_size[1]}]
+action_spaces:
+  joint_pos_6: {{dim: 6, gripper: [5], kind: absolute}}
+datasets:
+  - name: so100
+    weight: 1
+    source: {{format: lerobot, path: "{path}"}}
+    robot_type: SO-100
+    action_space: joint_pos_6
+    control_hz: 30
+    images: {{{views}}}
+    proprio: observation.state
+    language: task
+"""
