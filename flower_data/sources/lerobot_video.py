@@ -216,7 +216,8 @@ def torchcodec_problem() -> str | None:
     try:
         from torchcodec.decoders import VideoDecoder  # noqa: F401
     except Exception as e:  # ImportError, or a RuntimeError naming the libraries it could not load
-        return f"{type(e).__name__}: {str(e).strip().splitlines()[0][:200] if str(e).strip() else ''}"
+        first = (str(e).strip().splitlines() or [""])[0]
+        return f"{type(e).__name__}: {first[:200]}"
     return None
 
 
@@ -252,7 +253,7 @@ class TorchcodecVideo:
             raise
         except Exception:  # missing, unreadable, no video stream: PyAV's open says which
             self.close()
-            self._pyav = VideoFile(location, tolerance_s)
+            self._fallback()
 
     def _fallback(self) -> VideoFile:
         if self._pyav is None:
@@ -269,7 +270,7 @@ class TorchcodecVideo:
                 # The frame shown at t + tol/2: the one at t even when t lies a rounding below its pts.
                 batch = self._dec.get_frames_played_at(seconds=(want + self.tolerance_s / 2).tolist())
                 if np.all(np.abs(batch.pts_seconds.numpy() - want) < self.tolerance_s):
-                    return np.asarray(batch.data.numpy())
+                    return batch.data.numpy()
             except fs.StorageError:
                 raise
             except Exception:  # a damaged packet, a time past the end: PyAV names the step

@@ -148,8 +148,8 @@ def _images(policy: FlowerPolicy, images: Any, jpeg_quality: int | None) -> dict
         raise ValueError(f"unknown image views {unknown}; the model reads {views}")
     if not any(v in images for v in views):
         raise ValueError(f"no image given; the model reads {views}")
-    default = getattr(policy, "jpeg_quality", None)
-    out = {v: _frame(images[v], v, policy.image_size, jpeg_quality, default) if v in images else None for v in views}
+    q = policy.jpeg_quality
+    out = {v: _frame(images[v], v, policy.image_size, jpeg_quality, q) if v in images else None for v in views}
     shapes = {f.shape for f in out.values() if f is not None}
     if len(shapes) > 1:
         raise ValueError(
