@@ -162,6 +162,11 @@ def test_validation_errors(tmp_path) -> None:
     expect(lambda d: d["datasets"][0]["shards"][0].update(name="../x.tar"), "relative path")
     expect(lambda d: d["datasets"][0]["statistics"]["action"].update(mask=[True] * 7), "mask")
     expect(lambda d: d.update(manifest_sha256="zz"), "manifest_sha256")
+    expect(lambda d: d.update(jpeg_quality=0), r"jpeg_quality must be an int in \[1, 100\], got 0")
+    expect(lambda d: d.update(jpeg_quality="95"), r"jpeg_quality must be an int in \[1, 100\], got '95'")
+    # An older soup has no jpeg_quality; a newer one round-trips it.
+    assert SoupIndex.from_dict(good).jpeg_quality is None and "jpeg_quality" not in good
+    assert SoupIndex.from_dict({**good, "jpeg_quality": 90}).to_dict()["jpeg_quality"] == 90
     (tmp_path / "soup.json").write_text("{")
     with pytest.raises(SoupFormatError, match="not valid JSON"):
         load_soup(tmp_path)
