@@ -37,7 +37,7 @@ def _read(path: Path, max_episodes: int = 2, **kw: object) -> list[RawEpisode | 
 def _check_equal(got: list[RawEpisode | Skip], truth: list[synth.TwinEpisode]) -> None:
     assert len(got) == len(truth)
     for i, (ep, want) in enumerate(zip(got, truth, strict=True)):
-        assert isinstance(ep, RawEpisode) and ep.index == i and ep.episode_id.endswith(f".zarr #{i}")
+        assert isinstance(ep, RawEpisode) and ep.index == i and ep.episode_id == f"#{i}"
         for key, value in want.steps.items():
             np.testing.assert_array_equal(ep.steps[key], value, err_msg=key)
             assert np.asarray(ep.steps[key]).dtype == value.dtype
@@ -109,7 +109,7 @@ def test_nan_and_inf(copy: Path) -> None:
     out = _read(copy, errors="skip")
     assert [getattr(e, "reason", "ok") for e in out] == ["ok", "nan_action", "ok", "non_finite", "ok"]
     assert isinstance(out[1], Skip) and out[1].field == "action" and "first at step 2" in out[1].detail
-    with pytest.raises(EpisodeError, match=r"'kitchen', episode k\.zarr #1, field 'action': nan_action"):
+    with pytest.raises(EpisodeError, match=r"'kitchen', episode #1, field 'action': nan_action"):
         _read(copy)
 
 
@@ -232,9 +232,7 @@ def test_missing_chunk_skips_only_the_episodes_in_it(tmp_path: Path, zarr_format
         for k in want.steps:
             np.testing.assert_array_equal(got.steps[k], want.steps[k], err_msg=f"episode {i} {k}")
     first = min(hit_action)
-    with pytest.raises(
-        EpisodeError, match=rf"'kitchen', episode damaged\.zarr #{first}, field 'action': corrupt_record"
-    ):
+    with pytest.raises(EpisodeError, match=rf"'kitchen', episode #{first}, field 'action': corrupt_record"):
         _read(damaged)
     # Only the arrays a read uses are checked: without images the image chunk costs nothing.
     no_images = _read(damaged, errors="skip", images=False)

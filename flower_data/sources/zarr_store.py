@@ -223,7 +223,7 @@ class ZarrSource:
             missing.update(absent_chunks(read, lo, hi))
         specs = {k: self.step_specs[k] for k in arrays}
         for i in range(part.start, part.stop):
-            episode_id = f"{fs.basename(self.path)} #{i}"
+            episode_id = f"#{i}"  # the store is the one file: no file name, so the same id wherever it lies
             try:
                 yield self._episode(i, episode_id, lo, arrays, blocks, specs, missing, language)
             except EpisodeError as e:
